@@ -1,0 +1,250 @@
+"""Rulebooks: which input row feeds which output row through which kernel offset.
+
+Every rule has the form  x_in = stride * x_out + d - pad  for window offsets d in {0..w-1}^3:
+
+    convolution (stride 1, window s, pad (s-1)/2)   out(x) = sum_d K[d] f(x + d - c)
+                                                     (the cross-correlation of lax.conv)
+    pooling     (stride 2, window 2, pad 0)          out(x) = mean of f over the 2^3 block
+
+Output sites are either the input sites (*submanifold*) or every site whose window reaches an
+active input (*reach*: dilating convolution, pooling). Coordinates are encoded as int32 keys
+(i * Y + j) * Z + k; input keys are sorted once and all window offsets are looked up with
+``searchsorted``. No hash map, static shapes throughout, so rulebooks build under ``jit``/``vmap``.
+
+The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pairs compacted to
+a static ``pair_capacity`` (padding rows point past the end and are dropped). Build it once per
+resolution level and pass it to every layer of that level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ssconv_jax._checks import raise_if_overflow
+from ssconv_jax.sparse import SparseTensor
+
+__all__ = [
+    "Rulebook",
+    "conv_rulebook",
+    "pool_rulebook",
+    "build_rulebook",
+    "window_offsets",
+]
+
+_EMPTY = np.iinfo(np.int32).max  # key of padding rows: sorts last, matches nothing
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rulebook:
+    """Pairs between the rows of an input and an output SparseTensor (a pytree).
+
+    Arrays (one sample; vmap adds a leading batch axis)::
+
+        neighbors  (cap_out, W) int32  input row feeding output row p via offset o; in_capacity = none
+        in_idx     (W, P) int32        per offset, compacted input rows (in_capacity on padding)
+        out_idx    (W, P) int32        per offset, compacted output rows, ascending (cap_out on padding)
+        counts     (W,) int32          valid pairs per offset
+        out_coords (cap_out, 3) int32, out_mask (cap_out,) bool: the output sites
+        overflow   () bool             output sites or pairs exceeded their capacity
+
+    ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
+    offset is the identity (convolutions then skip its gather and scatter).
+    """
+
+    neighbors: jax.Array
+    in_idx: jax.Array
+    out_idx: jax.Array
+    counts: jax.Array
+    out_coords: jax.Array
+    out_mask: jax.Array
+    overflow: jax.Array
+    window: int = dataclasses.field(metadata=dict(static=True))
+    stride: int = dataclasses.field(metadata=dict(static=True))
+    pad: int = dataclasses.field(metadata=dict(static=True))
+    submanifold: bool = dataclasses.field(metadata=dict(static=True))
+    in_capacity: int = dataclasses.field(metadata=dict(static=True))
+    in_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+    out_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def out_capacity(self) -> int:
+        return self.out_coords.shape[-2]
+
+    @property
+    def pair_capacity(self) -> int:
+        return self.in_idx.shape[-1]
+
+    @property
+    def num_offsets(self) -> int:
+        return self.window**3
+
+    @property
+    def num_pairs(self) -> jax.Array:
+        """Total valid pairs, shape () (or (B,))."""
+        return jnp.sum(self.counts, axis=-1)
+
+    def output_tensor(self, features, irreps) -> SparseTensor:
+        """A SparseTensor on this rulebook's output sites with the given features."""
+        features = jnp.where(self.out_mask[..., None], features, 0)
+        return SparseTensor(
+            self.out_coords, features, self.out_mask, self.overflow, irreps, self.out_shape
+        )
+
+    def check(self) -> "Rulebook":
+        """Raise CapacityOverflowError if the overflow flag is set (outside jit)."""
+        raise_if_overflow(self.overflow, "Rulebook", force=True)
+        return self
+
+
+def window_offsets(window: int) -> np.ndarray:
+    """Offsets d in {0..window-1}^3 (window^3, 3) int32, raster order (matches DHW kernels)."""
+    r = np.arange(window)
+    return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+
+
+def _encode(coords, valid, shape):
+    X, Y, Z = shape
+    key = (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2]
+    return jnp.where(valid, key, _EMPTY).astype(jnp.int32)
+
+
+def _decode(keys, shape):
+    X, Y, Z = shape
+    return jnp.stack([keys // (Y * Z), (keys // Z) % Y, keys % Z], axis=-1).astype(jnp.int32)
+
+
+def _inside(coords, shape):
+    return jnp.all((coords >= 0) & (coords < jnp.asarray(shape, jnp.int32)), axis=-1)
+
+
+def build_rulebook(
+    coords,
+    mask,
+    spatial_shape,
+    *,
+    window: int,
+    stride: int,
+    pad: int,
+    submanifold: bool,
+    out_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> Rulebook:
+    """General rulebook for x_in = stride * x_out + d - pad (see module docstring).
+
+    coords (N, 3) int32 and mask (N,) bool of the input sites; spatial_shape their grid.
+    ``out_capacity`` (reach mode) defaults to N; ``pair_capacity`` per offset defaults to
+    min(N, out_capacity), which can never overflow (each output row has at most one input per
+    offset and vice versa). A smaller value compacts the pair lists (faster, may overflow).
+    """
+    if coords.ndim == 3:  # a stacked batch
+        fn = lambda c, m: build_rulebook(  # noqa: E731
+            c, m, spatial_shape, window=window, stride=stride, pad=pad,
+            submanifold=submanifold, out_capacity=out_capacity, pair_capacity=pair_capacity,
+        )
+        rb = jax.vmap(fn)(coords, mask)
+        raise_if_overflow(rb.overflow, "rulebook")
+        return rb
+    in_shape = tuple(int(s) for s in spatial_shape)
+    if int(np.prod(in_shape, dtype=np.int64)) >= _EMPTY:
+        raise ValueError(f"spatial_shape {in_shape} is too large for int32 keys")
+    n_in = coords.shape[0]
+    coords = coords.astype(jnp.int32)
+    offsets = jnp.asarray(window_offsets(window))  # (W, 3)
+    if submanifold:
+        if stride != 1 or 2 * pad != window - 1:
+            raise ValueError("submanifold rulebooks need stride 1 and a centred window")
+        out_shape = in_shape
+        out_coords, out_mask = coords, mask
+        out_cap = n_in
+        site_overflow = jnp.asarray(False)
+    else:
+        out_shape = tuple((s + 2 * pad - window) // stride + 1 for s in in_shape)
+        out_cap = n_in if out_capacity is None else int(out_capacity)
+        # every output a window offset reaches from an active input: x_out = (x_in - d + pad) / s
+        num = coords[None, :, :] - offsets[:, None, :] + pad  # (W, N, 3)
+        exact = jnp.all(num % stride == 0, axis=-1)
+        cand = num // stride
+        ok = exact & _inside(cand, out_shape) & mask[None, :]
+        keys = _encode(cand, ok, out_shape).reshape(-1)
+        uniq = jnp.unique(keys, size=out_cap + 1, fill_value=_EMPTY)
+        n_out = jnp.sum(uniq != _EMPTY)
+        site_overflow = n_out > out_cap
+        uniq = uniq[:out_cap]
+        out_mask = uniq != _EMPTY
+        out_coords = jnp.where(out_mask[:, None], _decode(uniq, out_shape),
+                               jnp.asarray(out_shape, jnp.int32))
+    # neighbour table: for every output row and offset, the input row (or n_in for none)
+    in_keys = _encode(coords, mask, in_shape)
+    order = jnp.argsort(in_keys)
+    sorted_keys = in_keys[order]
+    query = stride * out_coords[:, None, :] + offsets[None, :, :] - pad  # (cap_out, W, 3)
+    qvalid = out_mask[:, None] & _inside(query, in_shape)
+    qkeys = jnp.where(qvalid, _encode(query, qvalid, in_shape), -1)
+    pos = jnp.clip(jnp.searchsorted(sorted_keys, qkeys), 0, n_in - 1)
+    found = qvalid & (sorted_keys[pos] == qkeys)
+    neighbors = jnp.where(found, order[pos], n_in).astype(jnp.int32)
+    # per-offset compaction (output rows stay ascending)
+    pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
+    found_t = found.T  # (W, cap_out)
+    counts = jnp.sum(found_t, axis=-1).astype(jnp.int32)
+    slot = jnp.cumsum(found_t, axis=-1) - 1
+    slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped
+    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
+    w_idx = jnp.broadcast_to(jnp.arange(found_t.shape[0])[:, None], found_t.shape)
+    out_idx = jnp.full((found_t.shape[0], pcap), out_cap, jnp.int32)
+    out_idx = out_idx.at[w_idx, slot].set(rows, mode="drop")
+    in_idx = jnp.full((found_t.shape[0], pcap), n_in, jnp.int32)
+    in_idx = in_idx.at[w_idx, slot].set(neighbors.T, mode="drop")
+    overflow = site_overflow | jnp.any(counts > pcap)
+    rb = Rulebook(
+        neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
+        window, stride, pad, submanifold, n_in, in_shape, out_shape,
+    )
+    raise_if_overflow(overflow, "rulebook")
+    return rb
+
+
+def conv_rulebook(
+    st: SparseTensor,
+    kernel_size: int = 3,
+    mode: str = "submanifold",
+    out_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> Rulebook:
+    """Rulebook of a stride-1 convolution with an s^3 kernel ("submanifold" or "dilating").
+
+    Dilating output sites are all sites within the kernel's reach of an active input,
+    deduplicated into ``out_capacity`` rows (default: the input capacity).
+    """
+    if mode not in ("submanifold", "dilating"):
+        raise ValueError(f"mode must be 'submanifold' or 'dilating', got {mode!r}")
+    if kernel_size % 2 != 1:
+        raise ValueError(f"kernel_size must be odd, got {kernel_size}")
+    return build_rulebook(
+        st.coords, st.mask, st.spatial_shape, window=kernel_size, stride=1,
+        pad=(kernel_size - 1) // 2, submanifold=mode == "submanifold",
+        out_capacity=out_capacity, pair_capacity=pair_capacity,
+    )
+
+
+def pool_rulebook(
+    st: SparseTensor,
+    window: int = 2,
+    stride: int = 2,
+    pad: int = 0,
+    out_capacity: int | None = None,
+) -> Rulebook:
+    """Rulebook of a pooling window (default 2^3, stride 2): output grid ceil-free floor size.
+
+    The 2^3 / stride 2 window keeps exact equivariance under the 24 grid rotations when the grid
+    size is even; the original's 3^3 / stride 2 / pad 1 window is available with window=3, pad=1.
+    """
+    return build_rulebook(
+        st.coords, st.mask, st.spatial_shape, window=window, stride=stride, pad=pad,
+        submanifold=False, out_capacity=out_capacity,
+    )

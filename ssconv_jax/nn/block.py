@@ -1,0 +1,49 @@
+"""SSConvBlock: SSConv (with gate scalars) -> SteerableBatchNorm -> Gate -> FieldDropout."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+
+from ssconv_jax._checks import as_irreps
+from ssconv_jax.activation import gate, gate_irreps
+from ssconv_jax.basis import DEFAULT_SIGMA
+from ssconv_jax.neighbors import Rulebook
+from ssconv_jax.nn.conv import SSConv
+from ssconv_jax.nn.dropout import FieldDropout
+from ssconv_jax.nn.norm import SteerableBatchNorm
+from ssconv_jax.sparse import SparseTensor
+
+
+class SSConvBlock(nn.Module):
+    """One equivariant block. The conv emits ``gate_irreps(irreps_out)`` (an extra 0e gate per
+    l > 0 field); after norm, the gate maps it to ``irreps_out``.
+
+    Call ``block(st, rulebook=None, train=True)``; ``train`` selects batch statistics and
+    dropout (needs the ``dropout`` rng when ``dropout > 0``).
+    """
+
+    irreps_out: object
+    kernel_size: int = 3
+    mode: str = "submanifold"
+    out_capacity: int | None = None
+    dropout: float = 0.015
+    parity: bool = False
+    band_limit: Sequence[int] | None = None
+    sigma: float = DEFAULT_SIGMA
+    momentum: float = 0.99
+    dataflow: str = "gather_scatter"
+
+    @nn.compact
+    def __call__(self, st: SparseTensor, rulebook: Rulebook | None = None,
+                 train: bool = True) -> SparseTensor:
+        irreps_out = as_irreps(self.irreps_out, "irreps_out")
+        x = SSConv(gate_irreps(irreps_out), self.kernel_size, self.mode, self.out_capacity,
+                   self.parity, self.band_limit, self.sigma, dataflow=self.dataflow,
+                   name="conv")(st, rulebook)
+        x = SteerableBatchNorm(momentum=self.momentum, name="norm")(x, use_running_average=not train)
+        x = x.with_features(gate(x.features, irreps_out), irreps_out)
+        if self.dropout > 0:
+            x = FieldDropout(self.dropout, name="dropout")(x, deterministic=not train)
+        return x

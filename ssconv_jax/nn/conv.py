@@ -1,0 +1,67 @@
+"""SSConv: a sparse steerable convolution layer (parameters only; math in basis.py / conv.py)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ssconv_jax._checks import as_irreps
+from ssconv_jax.basis import DEFAULT_SIGMA, num_basis, steerable_kernel
+from ssconv_jax.conv import sparse_conv
+from ssconv_jax.neighbors import Rulebook
+from ssconv_jax.sparse import SparseTensor
+
+
+class SSConv(nn.Module):
+    """Sparse steerable convolution ``st.irreps -> irreps_out``.
+
+    Attributes:
+      irreps_out: output feature type (e3nn Irreps or string).
+      kernel_size: odd kernel size s (s^3 lattice).
+      mode: "submanifold" (output sites = input sites) or "dilating".
+      out_capacity: static row capacity of a dilating output (default: input capacity).
+      parity: False = SO(3) basis (paper), True = O(3) (parity-respecting).
+      band_limit, sigma: basis options (see basis.py).
+      use_bias: learnable bias on 0e output channels (rotation invariant, so allowed).
+      dataflow: see conv.py.
+
+    Call with a SparseTensor (one sample or a stacked batch) and optionally a prebuilt
+    ``rulebook`` shared across layers of a level. Weights ~ N(0, 1); the basis carries the
+    fan-in scaling. The kernel is rebuilt from the weights at every call (cheap, never stale).
+    """
+
+    irreps_out: object
+    kernel_size: int = 3
+    mode: str = "submanifold"
+    out_capacity: int | None = None
+    parity: bool = False
+    band_limit: Sequence[int] | None = None
+    sigma: float = DEFAULT_SIGMA
+    use_bias: bool = False
+    dataflow: str = "gather_scatter"
+    param_dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, st: SparseTensor, rulebook: Rulebook | None = None) -> SparseTensor:
+        irreps_out = as_irreps(self.irreps_out, "irreps_out")
+        kw = dict(band_limit=self.band_limit, parity=self.parity)
+        n = num_basis(st.irreps, irreps_out, self.kernel_size, **kw)
+        w = self.param("weights", nn.initializers.normal(1.0), (n,), self.param_dtype)
+        kernel = steerable_kernel(w, st.irreps, irreps_out, self.kernel_size, sigma=self.sigma,
+                                  **kw)
+        out = sparse_conv(st, kernel, self.mode, self.out_capacity, rulebook=rulebook,
+                          irreps_out=irreps_out, dataflow=self.dataflow)
+        if self.use_bias:
+            scalar = jnp.asarray([ir.l == 0 for mul, ir in irreps_out for _ in range(mul * ir.dim)])
+            b = self.param("bias", nn.initializers.zeros, (irreps_out.dim,), self.param_dtype)
+            out = out.with_features(out.features + jnp.where(scalar, b, 0))
+        return out
+
+
+def kernel_of(params, layer: SSConv, irreps_in) -> jax.Array:
+    """The dense kernel (s, s, s, in_dim, out_dim) of an SSConv's params (for ST-Conv / plots)."""
+    return steerable_kernel(params["weights"], irreps_in, layer.irreps_out, layer.kernel_size,
+                            band_limit=layer.band_limit, parity=layer.parity, sigma=layer.sigma)

@@ -1,0 +1,52 @@
+"""SSConvNet: stages of SSConvBlocks sharing one rulebook per level, pooling between stages."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+
+from ssconv_jax.neighbors import conv_rulebook
+from ssconv_jax.nn.block import SSConvBlock
+from ssconv_jax.nn.pool import AvgPool
+from ssconv_jax.sparse import SparseTensor
+
+
+class SSConvNet(nn.Module):
+    """A plain steerable network.
+
+    ``stages`` is a sequence of stages, each a sequence of block output irreps. Within a stage
+    every block is a submanifold SS-Conv on one shared rulebook (built once per level); after
+    every stage but the last (or all, with ``pool_last``) an average pool halves the grid.
+    ``level_capacities`` optionally sets the row capacity of each pooled level (default: the
+    previous level's capacity, which cannot overflow).
+
+    Returns the list of per-stage outputs (after their pool): the feature levels.
+    """
+
+    stages: Sequence[Sequence[object]]
+    kernel_size: int = 3
+    dropout: float = 0.015
+    parity: bool = False
+    pool_last: bool = True
+    level_capacities: Sequence[int] | None = None
+    pair_capacity: Sequence[int | None] | None = None
+    dataflow: str = "gather_scatter"
+
+    @nn.compact
+    def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
+        levels = []
+        x = st
+        n = len(self.stages)
+        for s, stage in enumerate(self.stages):
+            pcap = None if self.pair_capacity is None else self.pair_capacity[s]
+            rb = conv_rulebook(x, self.kernel_size, "submanifold", pair_capacity=pcap)
+            for b, irreps in enumerate(stage):
+                x = SSConvBlock(irreps, self.kernel_size, dropout=self.dropout,
+                                parity=self.parity, dataflow=self.dataflow,
+                                name=f"stage{s}_block{b}")(x, rb, train=train)
+            if s < n - 1 or self.pool_last:
+                cap = None if self.level_capacities is None else self.level_capacities[s]
+                x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)
+            levels.append(x)
+        return levels

@@ -1,0 +1,200 @@
+"""The per-object sample that every reader yields, and the pieces readers share: checked file
+loading (PNG, JSON, YAML, PLY) and back-projection of masked depth to a camera-frame cloud."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ssconv_jax.data.errors import DatasetFormatError
+
+
+@dataclass
+class ObjectSample:
+    """One annotated object in one RGB-D frame.
+
+    Attributes:
+        points: (N, 3) float32 segmented cloud, camera frame (OpenCV), metres.
+        rgb: (N, 3) float32 colours of those points in [0, 1].
+        pixels: (N, 2) int32 (row, column) of each point in the image.
+        R: (3, 3) float32 model-to-camera rotation; t: (3,) float32 translation, metres.
+        obj_id: object id. model_points: (M, 3) float32 model vertices, metres.
+        diameter: model diameter, metres. symmetric: scored with ADD-S.
+        scene_id, im_id, gt_id: where the annotation comes from (gt_id = index in the image's
+            annotation list). K: (3, 3) float32 intrinsics of the image.
+    """
+
+    points: np.ndarray
+    rgb: np.ndarray
+    pixels: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    obj_id: int
+    model_points: np.ndarray
+    diameter: float
+    symmetric: bool
+    scene_id: int
+    im_id: int
+    gt_id: int
+    K: np.ndarray
+
+
+@dataclass(frozen=True)
+class ObjectModelInfo:
+    """What a reader knows about one object model: points (M, 3) float32 metres (mesh vertices),
+    diameter (metres), symmetric."""
+
+    obj_id: int
+    points: np.ndarray
+    diameter: float
+    symmetric: bool
+
+
+class EmptySampleError(DatasetFormatError):
+    """A mask selects no pixel with a valid depth measurement."""
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float, mask: np.ndarray):
+    """Back-project the masked, valid depth pixels.
+
+    Args:
+        depth: (H, W) integer depth; value * depth_scale = millimetres; 0 = missing.
+        K: (3, 3) intrinsics (pixel centres at integer coordinates).
+        mask: (H, W) bool.
+
+    Returns:
+        points (N, 3) float32 metres (camera frame), pixels (N, 2) int32 (row, column).
+    """
+    if depth.shape != mask.shape:
+        raise ValueError(f"mask: shape {mask.shape} differs from depth shape {depth.shape}")
+    rows, cols = np.nonzero(mask & (depth > 0))
+    z = depth[rows, cols].astype(np.float64) * (float(depth_scale) / 1000.0)
+    x = (cols - K[0, 2]) * z / K[0, 0]
+    y = (rows - K[1, 2]) * z / K[1, 1]
+    pts = np.stack([x, y, z], axis=1).astype(np.float32)
+    return pts, np.stack([rows, cols], axis=1).astype(np.int32)
+
+
+def read_png(path: str, kind: str) -> np.ndarray:
+    """Read a PNG as ``kind``: "rgb" -> (H, W, 3) uint8; "depth" -> (H, W) uint16;
+    "mask" -> (H, W) bool (first channel > 127, so 0/255 and 3-channel 255 masks both work)."""
+    from PIL import Image
+
+    if not os.path.isfile(path):
+        raise DatasetFormatError(path, f"{kind} image not found")
+    try:
+        with Image.open(path) as im:
+            arr = np.array(im)
+    except Exception as exc:  # PIL raises several types for bad files
+        raise DatasetFormatError(path, f"cannot read {kind} image: {exc}") from exc
+    if kind == "rgb":
+        if arr.ndim == 2:
+            arr = np.repeat(arr[..., None], 3, axis=2)
+        if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+            raise DatasetFormatError(path, f"expected an RGB image, got shape {arr.shape}")
+        return arr[..., :3].astype(np.uint8)
+    if kind == "depth":
+        if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.integer):
+            raise DatasetFormatError(
+                path, f"expected a single-channel integer depth image, got {arr.shape} {arr.dtype}"
+            )
+        if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
+            raise DatasetFormatError(path, "depth values outside the uint16 range")
+        return arr.astype(np.uint16)
+    if kind == "mask":
+        if arr.ndim == 3:
+            arr = arr[..., 0]
+        if arr.ndim != 2:
+            raise DatasetFormatError(path, f"expected a mask image, got shape {arr.shape}")
+        return arr > 127
+    raise ValueError(f"kind: expected 'rgb', 'depth' or 'mask', got {kind!r}")
+
+
+def read_json(path: str):
+    """Load a JSON file, with errors naming the file."""
+    if not os.path.isfile(path):
+        raise DatasetFormatError(path, "file not found")
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetFormatError(path, f"invalid JSON: {exc}") from exc
+
+
+def read_yaml(path: str):
+    """Load a YAML file (safe loader: no code runs), with errors naming the file."""
+    import yaml
+
+    if not os.path.isfile(path):
+        raise DatasetFormatError(path, "file not found")
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    try:
+        with open(path) as fh:
+            return yaml.load(fh, Loader=loader)
+    except yaml.YAMLError as exc:
+        raise DatasetFormatError(path, f"invalid YAML: {exc}") from exc
+
+
+def read_ply_vertices_mm(path: str) -> np.ndarray:
+    """Vertices of a PLY mesh stored in millimetres, returned as (V, 3) float32 metres."""
+    import trimesh
+
+    if not os.path.isfile(path):
+        raise DatasetFormatError(path, "model file not found")
+    try:
+        mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types on malformed PLY
+        raise DatasetFormatError(path, f"cannot read PLY model: {exc}") from exc
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise DatasetFormatError(path, f"model has no vertices (shape {v.shape})")
+    return (v / 1000.0).astype(np.float32)
+
+
+def as_matrix(value, shape: tuple, path: str, what: str) -> np.ndarray:
+    """``value`` (a list of numbers) reshaped row-major to ``shape`` as float64, or a
+    :class:`DatasetFormatError` naming ``path`` and ``what``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DatasetFormatError(path, f"{what}: not a list of numbers ({exc})") from exc
+    if arr.size != int(np.prod(shape)):
+        raise DatasetFormatError(path, f"{what}: expected {int(np.prod(shape))} numbers, "
+                                       f"got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise DatasetFormatError(path, f"{what}: contains NaN or inf")
+    return arr.reshape(shape)
+
+
+def check_rotation(R: np.ndarray, path: str, what: str, tol: float = 1e-3) -> None:
+    """Raise a :class:`DatasetFormatError` unless ``R`` is a rotation matrix."""
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > tol or np.linalg.det(R) < 0:
+        raise DatasetFormatError(path, f"{what}: not a rotation matrix (|R R^T - I| = {err:.2g}, "
+                                       f"det = {np.linalg.det(R):.3f})")
+
+
+def make_sample(rgb, depth, mask, K, depth_scale, R, t, model: ObjectModelInfo, scene_id,
+                im_id, gt_id, mask_path: str) -> ObjectSample:
+    """Assemble an :class:`ObjectSample` from one frame's arrays; ``mask_path`` names the mask
+    in the error raised when it selects no valid depth."""
+    if mask.shape != depth.shape:
+        raise DatasetFormatError(mask_path, f"mask shape {mask.shape} differs from depth "
+                                            f"shape {depth.shape}")
+    if rgb.shape[:2] != depth.shape:
+        raise DatasetFormatError(mask_path, f"rgb shape {rgb.shape[:2]} differs from depth "
+                                            f"shape {depth.shape}")
+    pts, pix = depth_to_points(depth, K, depth_scale, mask)
+    if len(pts) == 0:
+        raise EmptySampleError(mask_path, f"mask of object {model.obj_id} (scene {scene_id}, "
+                                          f"image {im_id}) selects no pixel with valid depth")
+    colors = rgb[pix[:, 0], pix[:, 1]].astype(np.float32) / 255.0
+    return ObjectSample(
+        points=pts, rgb=colors, pixels=pix, R=np.asarray(R, np.float32),
+        t=np.asarray(t, np.float32).reshape(3), obj_id=int(model.obj_id),
+        model_points=model.points, diameter=float(model.diameter),
+        symmetric=bool(model.symmetric), scene_id=int(scene_id), im_id=int(im_id),
+        gt_id=int(gt_id), K=np.asarray(K, np.float32))

@@ -12,6 +12,7 @@ splits never share a stream (their poses are different draws).
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -323,7 +324,9 @@ def generate_bop_dataset(
         for job in jobs:
             collect(_scene_job(job))
     else:
-        with ProcessPoolExecutor(max_workers=int(workers)) as pool:
+        # spawn, not fork: forking a process that runs jax (multithreaded) can deadlock
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
             for res in pool.map(_scene_job, jobs):
                 collect(res)
     bar.close()

@@ -180,9 +180,23 @@ def render_instances(
     """
     backend = raycast.resolve_backend(backend)
     H, W = camera.height, camera.width
-    zbuf = np.full((H, W), np.inf)
+    rays, ray_norm = camera_rays(camera)
     inst_id = np.full((H, W), -1, dtype=np.int32)
     face = np.full((H, W), -1, dtype=np.int32)
+    if background is not None:  # the plane first; objects overwrite it where they are closer
+        n = np.asarray(background.normal, dtype=np.float32)
+        denom = rays @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zbuf = np.float64(np.dot(background.point, n)) / denom
+        zbuf[~(zbuf > raycast.NEAR) | ~np.isfinite(zbuf)] = np.inf
+        albedo = np.array(background.texture, dtype=np.float32)
+        normal = np.broadcast_to(n, (H, W, 3)).copy()
+        cos = np.abs(denom) / ray_norm
+    else:
+        zbuf = np.full((H, W), np.inf)
+        albedo = np.zeros((H, W, 3), dtype=np.float32)
+        normal = np.zeros((H, W, 3), dtype=np.float32)
+        cos = np.ones((H, W), dtype=np.float32)
     rois, fulls = [], []
     for i, inst in enumerate(instances):
         roi, z, f = _cast(inst, camera, backend)
@@ -197,38 +211,24 @@ def render_instances(
         sub[closer] = z[closer]
         inst_id[y0:y1, x0:x1][closer] = i
         face[y0:y1, x0:x1][closer] = f[closer]
-
-    albedo = np.zeros((H, W, 3), dtype=np.float32)
-    normal = np.zeros((H, W, 3), dtype=np.float32)
     for i, inst in enumerate(instances):
-        sel = inst_id == i
+        if rois[i] is None:
+            continue
+        x0, y0, x1, y1 = rois[i]
+        sel = inst_id[y0:y1, x0:x1] == i  # where this instance won (others may cover it)
         if not sel.any():
             continue
-        fi = face[sel]
-        albedo[sel] = inst.geometry.face_colors[fi]
-        normal[sel] = (inst.geometry.face_normals[fi] @ np.asarray(inst.R, np.float64).T).astype(
-            np.float32
-        )
-
-    rays, ray_norm = camera_rays(camera)
-    if background is not None:
-        n = np.asarray(background.normal, dtype=np.float64)
-        denom = rays @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zp = np.where(np.abs(denom) > 1e-9, np.dot(background.point, n) / denom, np.inf)
-        zp = np.where(zp > raycast.NEAR, zp, np.inf)
-        behind = zp < zbuf
-        zbuf[behind] = zp[behind]
-        inst_id[behind] = -1
-        face[behind] = -1
-        albedo[behind] = background.texture[behind]
-        normal[behind] = n.astype(np.float32)
-
+        fi = face[y0:y1, x0:x1][sel]
+        nrm = (inst.geometry.face_normals[fi] @ np.asarray(inst.R, np.float64).T)
+        albedo[y0:y1, x0:x1][sel] = inst.geometry.face_colors[fi]
+        normal[y0:y1, x0:x1][sel] = nrm
+        c = np.abs(np.einsum("nc,nc->n", rays[y0:y1, x0:x1][sel], nrm))
+        cos[y0:y1, x0:x1][sel] = c / ray_norm[y0:y1, x0:x1][sel]
     hit = np.isfinite(zbuf)
-    cos = np.abs(np.einsum("hwc,hwc->hw", rays, normal)) / ray_norm
-    cos = np.where(hit, cos, 1.0).astype(np.float32)
-    depth = np.where(hit, zbuf, 0.0)
-    return Render(depth, inst_id, face, cos, albedo, normal, rois, fulls)
+    cos[~hit] = 1.0
+    zbuf[~hit] = 0.0
+    return Render(zbuf, inst_id, face, cos.astype(np.float32, copy=False), albedo, normal, rois,
+                  fulls)
 
 
 @dataclass(frozen=True)
@@ -270,12 +270,14 @@ def degrade_depth(
     valid = d > 0
     out = d.copy()
     if params.noise_scale > 0:
-        out = out + rng.standard_normal(d.shape) * axial_noise_sigma(d) * params.noise_scale
+        noise = rng.standard_normal(d.shape, dtype=np.float32)
+        out = out + noise * (axial_noise_sigma(d) * params.noise_scale)
     drop = np.zeros(d.shape, dtype=bool)
     if params.dropout > 0:
-        drop |= rng.random(d.shape) < params.dropout
+        drop |= rng.random(d.shape, dtype=np.float32) < params.dropout
     if params.grazing_drop > 0:
-        drop |= (cos_incidence < params.grazing_cos) & (rng.random(d.shape) < params.grazing_drop)
+        graze = cos_incidence < params.grazing_cos
+        drop |= graze & (rng.random(d.shape, dtype=np.float32) < params.grazing_drop)
     if params.edge_drop > 0 and np.isfinite(params.edge_jump):
         jump = np.zeros(d.shape, dtype=bool)
         dy = np.abs(np.diff(d, axis=0)) > params.edge_jump
@@ -284,7 +286,7 @@ def degrade_depth(
         jump[:-1] |= dy
         jump[:, 1:] |= dx
         jump[:, :-1] |= dx
-        drop |= jump & (rng.random(d.shape) < params.edge_drop)
+        drop |= jump & (rng.random(d.shape, dtype=np.float32) < params.edge_drop)
     out[~valid | drop | (out <= 0)] = 0.0
     return out
 
@@ -330,14 +332,16 @@ def shade(render: Render, lighting: Lighting, rng: np.random.Generator | None) -
     """
     light = np.asarray(lighting.direction, dtype=np.float32)
     light = light / np.linalg.norm(light)
-    lam = np.clip(render.normal @ light, 0.0, None)
-    # normals may point away from the camera for background planes seen from behind: use |n.l|
-    # only for the plane, whose orientation is arbitrary
-    lam = np.where(render.instance < 0, np.abs(render.normal @ light), lam)
-    intensity = lighting.ambient + lighting.diffuse * lam
-    img = render.albedo * intensity[..., None] * np.asarray(lighting.color, np.float32)
-    img = lighting.gain * np.clip(img, 0.0, 1.0) ** lighting.gamma
+    # two-sided Lambert: the plane's normal may face either way; objects face the camera
+    intensity = np.float32(lighting.ambient) + np.float32(lighting.diffuse) * np.abs(
+        render.normal @ light)
+    img = render.albedo * intensity[..., None]
+    img *= np.asarray(lighting.color, np.float32)
+    # exposure and gamma through a 256-entry table on the quantised linear image
+    lut = (lighting.gain * (np.arange(256) / 255.0) ** lighting.gamma * 255.0).astype(np.float32)
+    code = np.rint(np.clip(img, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
+    out = lut[code]
     if rng is not None and lighting.noise > 0:
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(lighting.noise)
-    img = np.where((render.depth > 0)[..., None], img, 0.0)
-    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+        out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(255.0 * lighting.noise)
+    out[render.depth <= 0] = 0.0
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)

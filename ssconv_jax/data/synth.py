@@ -15,7 +15,7 @@ import json
 import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -210,23 +210,38 @@ def _save_png(path: str, array: np.ndarray) -> None:
     Image.fromarray(array).save(path, compress_level=1)
 
 
-def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera) -> tuple:
-    """Write one frame's images; return its (scene_camera, scene_gt, scene_gt_info) entries."""
-    _save_png(os.path.join(scene_dir, "rgb", f"{im_id:06d}.png"), frame.rgb)
-    _save_png(os.path.join(scene_dir, "depth", f"{im_id:06d}.png"), frame.depth)
+def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera,
+                pool: ThreadPoolExecutor | None = None) -> tuple:
+    """Write one frame's images; return its (scene_camera, scene_gt, scene_gt_info) entries.
+
+    With a thread ``pool`` the PNG encoding (which releases the GIL) runs in the background and
+    a fourth element, the list of futures, is returned; the caller must wait for them.
+    """
+    futures = []
+
+    def save(path, array):
+        if pool is None:
+            _save_png(path, array)
+        else:
+            futures.append(pool.submit(_save_png, path, array))
+
+    save(os.path.join(scene_dir, "rgb", f"{im_id:06d}.png"), frame.rgb)
+    save(os.path.join(scene_dir, "depth", f"{im_id:06d}.png"), frame.depth)
     gts, infos = [], []
     for gt_id, (obj_id, R, t, m, mv) in enumerate(
         zip(frame.obj_ids, frame.R, frame.t, frame.masks, frame.masks_visib, strict=True)
     ):
-        _save_png(os.path.join(scene_dir, "mask", f"{im_id:06d}_{gt_id:06d}.png"),
-                  m.astype(np.uint8) * 255)
-        _save_png(os.path.join(scene_dir, "mask_visib", f"{im_id:06d}_{gt_id:06d}.png"),
-                  mv.astype(np.uint8) * 255)
+        save(os.path.join(scene_dir, "mask", f"{im_id:06d}_{gt_id:06d}.png"),
+             m.astype(np.uint8) * 255)
+        save(os.path.join(scene_dir, "mask_visib", f"{im_id:06d}_{gt_id:06d}.png"),
+             mv.astype(np.uint8) * 255)
         gts.append({"cam_R_m2c": [float(x) for x in np.asarray(R).ravel()],
                     "cam_t_m2c": [float(x) for x in np.asarray(t).ravel() * 1000.0],
                     "obj_id": int(obj_id)})
         infos.append(gt_info(m, mv, frame.depth))
     cam = {"cam_K": [float(x) for x in camera.K.ravel()], "depth_scale": camera.depth_scale}
+    if pool is not None:
+        return cam, gts, infos, futures
     return cam, gts, infos
 
 
@@ -239,11 +254,19 @@ def _scene_job(args) -> dict:
     out_dir, split, obj_id, im_ids, camera, seed, config, backend = args
     scene_dir = os.path.join(out_dir, split, f"{obj_id:06d}")
     cams, gts, infos = {}, {}, {}
-    for im_id in im_ids:
-        frame = render_frame(obj_id, camera, frame_rng(seed, split, obj_id, im_id), config,
-                             backend)
-        cams[str(im_id)], gts[str(im_id)], infos[str(im_id)] = write_frame(
-            scene_dir, im_id, frame, camera)
+    pending = []
+    with ThreadPoolExecutor(max_workers=2) as pool:  # PNG encoding overlaps rendering
+        for im_id in im_ids:
+            frame = render_frame(obj_id, camera, frame_rng(seed, split, obj_id, im_id), config,
+                                 backend)
+            key = str(im_id)
+            cams[key], gts[key], infos[key], futures = write_frame(scene_dir, im_id, frame,
+                                                                   camera, pool)
+            pending.extend(futures)
+            while len(pending) > 16:  # bound the frames held in memory
+                pending.pop(0).result()
+        for f in pending:
+            f.result()
     return {"split": split, "obj_id": obj_id, "camera": cams, "gt": gts, "gt_info": infos}
 
 

@@ -226,12 +226,17 @@ def steerable_basis(
         raise ValueError(f"points must have shape (..., 3), got {points.shape}")
     if not jnp.issubdtype(points.dtype, jnp.floating):
         points = points.astype(jnp.float32)
-    blocks, n = _blocks(irreps_in, irreps_out, kernel_size, band_limit, bool(parity))
+    return _basis_at(points, irreps_in, irreps_out, kernel_size, band_limit, bool(parity), float(sigma))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
+def _basis_at(points, irreps_in, irreps_out, kernel_size, band_limit, parity, sigma):
+    blocks, n = _blocks(irreps_in, irreps_out, kernel_size, band_limit, parity)
     batch = points.shape[:-1]
     out = jnp.zeros(batch + (n, irreps_out.dim, irreps_in.dim), points.dtype)
     for b in blocks:
-        elements = basis_elements(b.ir_in, b.ir_out, kernel_size, band_limit, bool(parity))
-        _, norms = _lattice_pair(b.ir_in, b.ir_out, kernel_size, band_limit, bool(parity), sigma)
+        elements = basis_elements(b.ir_in, b.ir_out, kernel_size, band_limit, parity)
+        _, norms = _lattice_pair(b.ir_in, b.ir_out, kernel_size, band_limit, parity, sigma)
         vals = _pair_values(jnp, points, b.ir_in, b.ir_out, elements, sigma, _sh_jax)
         vals = vals * jnp.asarray(b.scale / norms, points.dtype)[:, None, None]  # (..., n_e, k, l)
         eye_o = jnp.eye(b.mul_out, dtype=points.dtype)
@@ -263,13 +268,20 @@ def steerable_kernel(
     irreps_in, irreps_out, kernel_size, band_limit = _normalise_args(
         irreps_in, irreps_out, kernel_size, band_limit
     )
-    blocks, n = _blocks(irreps_in, irreps_out, kernel_size, band_limit, bool(parity))
+    n = _blocks(irreps_in, irreps_out, kernel_size, band_limit, bool(parity))[1]
     weights = jnp.asarray(weights)
     if weights.shape != (n,):
         raise ValueError(
             f"weights must have shape ({n},) for {irreps_in} -> {irreps_out} "
             f"(kernel_size={kernel_size}), got {weights.shape}"
         )
+    return _kernel(weights, irreps_in, irreps_out, kernel_size, band_limit, bool(parity),
+                   float(sigma))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6))
+def _kernel(weights, irreps_in, irreps_out, kernel_size, band_limit, parity, sigma):
+    blocks = _blocks(irreps_in, irreps_out, kernel_size, band_limit, parity)[0]
     dtype = weights.dtype
     s3 = kernel_size**3
     rows = []  # one row of blocks per input entry j, columns = output entries i
@@ -281,7 +293,7 @@ def steerable_kernel(
             if b is None:
                 cols.append(jnp.zeros((s3, mul_i * ir_i.dim, mul_o * ir_o.dim), dtype))
                 continue
-            basis, _ = _lattice_pair(ir_i, ir_o, kernel_size, band_limit, bool(parity), sigma)
+            basis, _ = _lattice_pair(ir_i, ir_o, kernel_size, band_limit, parity, sigma)
             basis = jnp.asarray(basis * b.scale, dtype)  # (S, e, a, c)
             w = weights[b.w_start: b.w_start + b.mul_out * b.mul_in * b.n_e]
             w = w.reshape(b.mul_out, b.mul_in, b.n_e)

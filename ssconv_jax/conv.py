@@ -14,6 +14,8 @@ Measured choices live in ``benchmarks/conv_layer.py``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -31,6 +33,7 @@ def _gather(x, idx):
     return x.at[idx].get(mode="fill", fill_value=0)
 
 
+@functools.partial(jax.jit, static_argnames=("dataflow",))
 def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = "gather_scatter"):
     """Output features (cap_out, C_out) of features (cap_in, C_in) through ``rulebook``.
 
@@ -55,12 +58,20 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = "gather
     kernel = kernel.astype(dtype)
     centre = W // 2 if rulebook.submanifold else None
     if dataflow == "gather_scatter":
+        # lax.scan over offsets: one compiled body instead of W unrolled gathers / scatters
+        # (compile time stays flat in W; s = 5 would otherwise unroll 125 of each).
+        offsets = [o for o in range(W) if o != centre]
+        sel = jnp.asarray(offsets, jnp.int32)
         out = features @ kernel[centre] if centre is not None else jnp.zeros((cap_out, c_out), dtype)
-        for o in range(W):
-            if o == centre:
-                continue
-            y = _gather(features, rulebook.in_idx[o]) @ kernel[o]
-            out = out.at[rulebook.out_idx[o]].add(y, mode="drop", indices_are_sorted=True)
+
+        def step(acc, xs):
+            in_idx, out_idx, k = xs
+            y = _gather(features, in_idx) @ k
+            return acc.at[out_idx].add(y, mode="drop", indices_are_sorted=True), None
+
+        if offsets:
+            xs = (rulebook.in_idx[sel], rulebook.out_idx[sel], kernel[sel])
+            out, _ = jax.lax.scan(step, out, xs)
     elif dataflow == "segment_sum":
         g = _gather(features, rulebook.in_idx)  # (W, P, C_in)
         y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)

@@ -19,6 +19,7 @@ resolution level and pass it to every layer of that level.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -141,23 +142,30 @@ def build_rulebook(
     min(N, out_capacity), which can never overflow (each output row has at most one input per
     offset and vice versa). A smaller value compacts the pair lists (faster, may overflow).
     """
-    if coords.ndim == 3:  # a stacked batch
-        fn = lambda c, m: build_rulebook(  # noqa: E731
-            c, m, spatial_shape, window=window, stride=stride, pad=pad,
-            submanifold=submanifold, out_capacity=out_capacity, pair_capacity=pair_capacity,
-        )
-        rb = jax.vmap(fn)(coords, mask)
-        raise_if_overflow(rb.overflow, "rulebook")
-        return rb
     in_shape = tuple(int(s) for s in spatial_shape)
     if int(np.prod(in_shape, dtype=np.int64)) >= _EMPTY:
         raise ValueError(f"spatial_shape {in_shape} is too large for int32 keys")
+    if submanifold and (stride != 1 or 2 * pad != window - 1):
+        raise ValueError("submanifold rulebooks need stride 1 and a centred window")
+    # submanifold outputs are the inputs: out_capacity is irrelevant (and must not recompile)
+    out_capacity = None if submanifold else out_capacity
+    static = (in_shape, int(window), int(stride), int(pad), bool(submanifold),
+              None if out_capacity is None else int(out_capacity),
+              None if pair_capacity is None else int(pair_capacity))
+    fn = _build
+    for _ in range(coords.ndim - 2):  # stacked batch axes
+        fn = jax.vmap(fn, in_axes=(0, 0) + (None,) * 7)
+    rb = fn(jnp.asarray(coords), jnp.asarray(mask), *static)
+    raise_if_overflow(rb.overflow, "rulebook")
+    return rb
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7, 8))
+def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacity, pair_capacity):
     n_in = coords.shape[0]
     coords = coords.astype(jnp.int32)
     offsets = jnp.asarray(window_offsets(window))  # (W, 3)
     if submanifold:
-        if stride != 1 or 2 * pad != window - 1:
-            raise ValueError("submanifold rulebooks need stride 1 and a centred window")
         out_shape = in_shape
         out_coords, out_mask = coords, mask
         out_cap = n_in
@@ -201,12 +209,10 @@ def build_rulebook(
     in_idx = jnp.full((found_t.shape[0], pcap), n_in, jnp.int32)
     in_idx = in_idx.at[w_idx, slot].set(neighbors.T, mode="drop")
     overflow = site_overflow | jnp.any(counts > pcap)
-    rb = Rulebook(
+    return Rulebook(
         neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
         window, stride, pad, submanifold, n_in, in_shape, out_shape,
     )
-    raise_if_overflow(overflow, "rulebook")
-    return rb
 
 
 def conv_rulebook(

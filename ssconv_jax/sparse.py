@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax._checks import as_irreps, raise_if_overflow
+from ssconv_jax._checks import as_irreps, concrete_value, raise_if_overflow
 
 __all__ = ["SparseTensor"]
 
@@ -90,6 +90,7 @@ class SparseTensor:
         if irreps.dim != x.shape[-1]:
             raise ValueError(f"x has {x.shape[-1]} channels but irreps {irreps} has dim {irreps.dim}")
         capacity = _check_capacity(capacity)
+        _check_finite(x, "x")
         spatial_shape = tuple(int(s) for s in x.shape[:3])
         active = jnp.any(x != 0, axis=-1)
         (i, j, k) = jnp.nonzero(active, size=capacity, fill_value=0)
@@ -134,6 +135,7 @@ class SparseTensor:
             raise ValueError(
                 f"features has {features.shape[-1]} channels but irreps {irreps} has dim {irreps.dim}"
             )
+        _check_finite(features, "features")
         spatial_shape = tuple(int(s) for s in spatial_shape)
         if len(spatial_shape) != 3 or min(spatial_shape) < 1:
             raise ValueError(f"spatial_shape must be 3 positive ints, got {spatial_shape}")
@@ -158,8 +160,11 @@ class SparseTensor:
     # ---------------------------------------------------------------- conversions
     def to_dense(self) -> jax.Array:
         """Dense grid (X, Y, Z, C) with zeros at inactive sites (vmap adds the batch axis)."""
+        return _to_dense(self)
+
+    def _to_dense_one(self) -> jax.Array:
         if self.coords.ndim != 2:
-            return jax.vmap(SparseTensor.to_dense)(self)
+            return jax.vmap(SparseTensor._to_dense_one)(self)
         c = jnp.where(self.mask[:, None], self.coords, self.sentinel)
         grid = jnp.zeros(self.spatial_shape + (self.features.shape[-1],), self.features.dtype)
         return grid.at[c[:, 0], c[:, 1], c[:, 2]].add(self.features, mode="drop")
@@ -178,19 +183,27 @@ class SparseTensor:
         )
 
 
+_to_dense = jax.jit(SparseTensor._to_dense_one)
+
+
 def _check_capacity(capacity) -> int:
     if not isinstance(capacity, (int, np.integer)) or isinstance(capacity, bool) or capacity < 1:
         raise ValueError(f"capacity must be a positive int (static), got {capacity!r}")
     return int(capacity)
 
 
+def _check_finite(x, name: str) -> None:
+    """Reject NaN / inf when the values are concrete (under jit they cannot be inspected)."""
+    value = concrete_value(x)
+    if value is not None and not np.all(np.isfinite(value)):
+        bad = int(np.sum(~np.isfinite(value)))
+        raise ValueError(f"{name}: {bad} non-finite values (NaN or inf)")
+
+
 def _check_concrete_coords(coords, mask, inside, spatial_shape) -> None:
     """Validate coordinates eagerly when their values are known (no-op under jit)."""
-    try:
-        c = np.asarray(coords)
-        m = np.asarray(mask)
-        ins = np.asarray(inside)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+    c, m, ins = concrete_value(coords), concrete_value(mask), concrete_value(inside)
+    if c is None or m is None or ins is None:
         return
     bad = m & ~ins
     if bad.any():

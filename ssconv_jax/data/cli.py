@@ -33,7 +33,7 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--depth-scale", type=float, default=1.0, help="mm per depth unit (1.0)")
     p.add_argument("--backend", choices=("auto", "numpy", "embree"), default="auto",
-                   help="ray caster (auto: embree when embreex is installed)")
+                   help="ray caster (auto = numpy; embree needs embreex, same results)")
     p.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
     p.add_argument("--clean", action="store_true",
                    help="no clutter, no depth degradation, fixed lighting")

@@ -11,8 +11,10 @@ of the first surface hit by the ray through that pixel's centre and the index of
 * ``"embree"`` (when ``embreex`` is importable): trimesh's Embree intersector, built once per
   mesh in the model frame; rays are moved into the model frame instead of moving the mesh.
 
-``"auto"`` picks embree when available. trimesh's own pure-Python intersector
-(``trimesh.ray.ray_triangle``) needs ``rtree``, which is not a dependency, so it is not used.
+``"auto"`` picks numpy: both backends give the same first hits (to ~1e-15 m), and at object-sized
+footprints the numpy caster measured as fast as Embree here (benchmarks/synth_speed.py), so
+datasets do not depend on whether embreex happens to be installed. trimesh's own pure-Python
+intersector (``trimesh.ray.ray_triangle``) needs ``rtree``, which is not a dependency.
 
 Pixel convention (OpenCV): the centre of column ``u``, row ``v`` is at image coordinates (u, v); the
 ray through it has camera direction ((u - cx) / fx, (v - cy) / fy, 1).
@@ -39,7 +41,7 @@ _CHUNK = 1 << 21
 def resolve_backend(backend: str) -> str:
     """Map ``"auto"`` to a concrete backend and check that the requested one exists."""
     if backend == "auto":
-        return "embree" if HAS_EMBREE else "numpy"
+        return "numpy"
     if backend == "embree" and not HAS_EMBREE:
         raise ValueError("backend: 'embree' requested but embreex is not installed")
     if backend not in ("numpy", "embree"):

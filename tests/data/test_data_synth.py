@@ -141,3 +141,11 @@ def test_workers_do_not_change_results(tmp_path):
     generate_bop_dataset(tmp_path / "a", workers=1, **kw)
     generate_bop_dataset(tmp_path / "b", workers=2, **kw)
     assert _tree(tmp_path / "a") == _tree(tmp_path / "b")
+
+
+def test_top_level_cli_registers_synth():
+    pytest.importorskip("ssconv_jax.selftest")  # the top-level CLI also needs the self-test
+    from ssconv_jax.cli import build_parser
+
+    args = build_parser().parse_args(["synth", "out", "--n-train", "2"])
+    assert args.func.__name__ == "run_synth" and args.n_train == 2

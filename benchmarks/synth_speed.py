@@ -31,21 +31,24 @@ def render_only(backend: str, frames: int) -> float:
         render_frame(o, cam, frame_rng(99, "train", o, 0), backend=backend)
     for o in SYNTH_OBJECT_IDS:
         render_frame(o, cam, frame_rng(98, "train", o, 0), backend=backend)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(frames):
         o = SYNTH_OBJECT_IDS[i % len(SYNTH_OBJECT_IDS)]
         render_frame(o, cam, frame_rng(0, "train", o, i), backend=backend)
-    return frames / (time.perf_counter() - t0)
+    return frames / (time.perf_counter() - t0), frames / (time.process_time() - c0)
 
 
 def end_to_end(backend: str, frames: int, workers: int) -> float:
     n_obj = 4
     per_obj = max(1, frames // n_obj)
+    c0 = time.process_time()
     with tempfile.TemporaryDirectory() as d:
         res = generate_bop_dataset(os.path.join(d, "ds"), per_obj, 0,
                                    objects=SYNTH_OBJECT_IDS[:n_obj], seed=0,
                                    backend=backend, workers=workers, progress=False)
-    return res["frames_per_second"]
+    cpu = time.process_time() - c0  # this process and its threads, not child processes
+    n = per_obj * n_obj
+    return res["frames_per_second"], (n / cpu if workers == 1 else None)
 
 
 def main() -> int:
@@ -57,15 +60,18 @@ def main() -> int:
     backends = ["numpy"] + (["embree"] if raycast.HAS_EMBREE else [])
     rows = []
     for b in backends:
-        rows.append({"backend": b, "stage": "render only", "workers": 1,
-                     "fps": render_only(b, args.frames)})
+        fps, cpu = render_only(b, args.frames)
+        rows.append({"backend": b, "stage": "render only", "workers": 1, "fps": fps,
+                     "frames_per_cpu_second": cpu})
         for w in (1, 2):
-            rows.append({"backend": b, "stage": "render + write BOP", "workers": w,
-                         "fps": end_to_end(b, 2 * args.frames if w > 1 else args.frames, w)})
-    print("| backend | stage | workers | frames/s (640x480) |")
-    print("|---|---|---:|---:|")
+            fps, cpu = end_to_end(b, 2 * args.frames if w > 1 else args.frames, w)
+            rows.append({"backend": b, "stage": "render + write BOP", "workers": w, "fps": fps,
+                         "frames_per_cpu_second": cpu})
+    print("| backend | stage | workers | frames/s wall (640x480) | frames per CPU-second |")
+    print("|---|---|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['backend']} | {r['stage']} | {r['workers']} | {r['fps']:.1f} |")
+        cpu = "-" if r["frames_per_cpu_second"] is None else f"{r['frames_per_cpu_second']:.1f}"
+        print(f"| {r['backend']} | {r['stage']} | {r['workers']} | {r['fps']:.1f} | {cpu} |")
     out = {"image_size": [640, 480], "frames": args.frames, "cpu_count": os.cpu_count(),
            "machine": platform.machine(), "python": platform.python_version(),
            "numpy": np.__version__, "embree_available": raycast.HAS_EMBREE,

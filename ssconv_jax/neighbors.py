@@ -8,8 +8,9 @@ Every rule has the form  x_in = stride * x_out + d - pad  for window offsets d i
 
 Output sites are either the input sites (*submanifold*) or every site whose window reaches an
 active input (*reach*: dilating convolution, pooling). Coordinates are encoded as int32 keys
-(i * Y + j) * Z + k; input keys are sorted once and all window offsets are looked up with
-``searchsorted``. No hash map, static shapes throughout, so rulebooks build under ``jit``/``vmap``.
+(i * Y + j) * Z + k; input keys are sorted once and each (dx, dy) column of window offsets is
+found with one ``searchsorted`` (then a walk along z). No hash map, static shapes throughout, so
+rulebooks build under ``jit``/``vmap``.
 
 The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pairs compacted to
 a static ``pair_capacity`` (padding rows point past the end and are dropped). Build it once per
@@ -123,6 +124,15 @@ def _inside(coords, shape):
     return jnp.all((coords >= 0) & (coords < jnp.asarray(shape, jnp.int32)), axis=-1)
 
 
+def _out_size(size: int, window: int, stride: int, pad: int) -> int:
+    """Output grid size: the usual floor formula, extended by one (ceil mode) where the last
+    input index would otherwise reach no output window, so that no active site is dropped."""
+    out = (size + 2 * pad - window) // stride + 1
+    if (out - 1) * stride - pad + window - 1 < size - 1:
+        out += 1
+    return max(out, 1)
+
+
 def build_rulebook(
     coords,
     mask,
@@ -171,7 +181,7 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
         out_cap = n_in
         site_overflow = jnp.asarray(False)
     else:
-        out_shape = tuple((s + 2 * pad - window) // stride + 1 for s in in_shape)
+        out_shape = tuple(_out_size(s, window, stride, pad) for s in in_shape)
         out_cap = n_in if out_capacity is None else int(out_capacity)
         # every output a window offset reaches from an active input: x_out = (x_in - d + pad) / s
         num = coords[None, :, :] - offsets[:, None, :] + pad  # (W, N, 3)
@@ -188,31 +198,57 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
                                jnp.asarray(out_shape, jnp.int32))
     # neighbour table: for every output row and offset, the input row (or n_in for none)
     in_keys = _encode(coords, mask, in_shape)
-    order = jnp.argsort(in_keys)
+    order = jnp.argsort(in_keys).astype(jnp.int32)
     sorted_keys = in_keys[order]
-    query = stride * out_coords[:, None, :] + offsets[None, :, :] - pad  # (cap_out, W, 3)
-    qvalid = out_mask[:, None] & _inside(query, in_shape)
-    qkeys = jnp.where(qvalid, _encode(query, qvalid, in_shape), -1)
-    pos = jnp.clip(jnp.searchsorted(sorted_keys, qkeys), 0, n_in - 1)
-    found = qvalid & (sorted_keys[pos] == qkeys)
-    neighbors = jnp.where(found, order[pos], n_in).astype(jnp.int32)
-    # per-offset compaction (output rows stay ascending)
+    neighbors = _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad)
+    found = neighbors < n_in
+    # per-offset compaction (output rows stay ascending); one scatter of (in, out) row pairs
     pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
     found_t = found.T  # (W, cap_out)
-    counts = jnp.sum(found_t, axis=-1).astype(jnp.int32)
-    slot = jnp.cumsum(found_t, axis=-1) - 1
-    slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped
+    n_w = found_t.shape[0]
+    counts = jnp.sum(found_t, axis=-1, dtype=jnp.int32)
+    slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
+    slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
     rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
-    w_idx = jnp.broadcast_to(jnp.arange(found_t.shape[0])[:, None], found_t.shape)
-    out_idx = jnp.full((found_t.shape[0], pcap), out_cap, jnp.int32)
-    out_idx = out_idx.at[w_idx, slot].set(rows, mode="drop")
-    in_idx = jnp.full((found_t.shape[0], pcap), n_in, jnp.int32)
-    in_idx = in_idx.at[w_idx, slot].set(neighbors.T, mode="drop")
+    w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
+    pairs = jnp.stack([neighbors.T, rows], axis=-1)  # (W, cap_out, 2)
+    buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
+    buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
+    in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
     overflow = site_overflow | jnp.any(counts > pcap)
     return Rulebook(
         neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
         window, stride, pad, submanifold, n_in, in_shape, out_shape,
     )
+
+
+def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad):
+    """Neighbour table (cap_out, window^3): input row of x_in = stride * x_out + d - pad, or n_in.
+
+    The window offsets sharing (dx, dy) query ``window`` consecutive keys k0, k0 + 1, ... (z is
+    the fastest axis of the key), so one binary search per (dx, dy) column finds the insertion
+    point of k0 and the following keys are checked by walking forward (active keys are unique):
+    window^2 searches per output row instead of window^3.
+    """
+    n_in = sorted_keys.shape[0]
+    X, Y, Z = in_shape
+    base = jnp.asarray(window_offsets(window)[::window])  # (window^2, 3), dz = 0
+    q = stride * out_coords[:, None, :] + base[None, :, :] - pad  # (cap_out, window^2, 3)
+    col_ok = out_mask[:, None] & (q[..., 0] >= 0) & (q[..., 0] < X) & (q[..., 1] >= 0) & (q[..., 1] < Y)
+    z0 = q[..., 2]
+    run_ok = col_ok & (z0 < Z) & (z0 + window > 0)
+    # invalid runs query negative keys that match nothing (active keys are >= 0)
+    k0 = jnp.where(run_ok, (q[..., 0] * Y + q[..., 1]) * Z + z0, -window - 1).astype(jnp.int32)
+    pos = jnp.searchsorted(sorted_keys, k0).astype(jnp.int32)  # insertion point of k0
+    cols = []
+    for dz in range(window):
+        p = jnp.minimum(pos, n_in - 1)
+        hit = sorted_keys[p] == k0 + dz
+        z = z0 + dz
+        ok = col_ok & (z >= 0) & (z < Z) & hit
+        cols.append(jnp.where(ok, order[p], n_in))
+        pos = pos + hit  # now the insertion point of k0 + dz + 1
+    return jnp.stack(cols, axis=-1).reshape(out_coords.shape[0], -1).astype(jnp.int32)
 
 
 def conv_rulebook(
@@ -245,10 +281,13 @@ def pool_rulebook(
     pad: int = 0,
     out_capacity: int | None = None,
 ) -> Rulebook:
-    """Rulebook of a pooling window (default 2^3, stride 2): output grid ceil-free floor size.
+    """Rulebook of a pooling window (default 2^3, stride 2).
 
-    The 2^3 / stride 2 window keeps exact equivariance under the 24 grid rotations when the grid
-    size is even; the original's 3^3 / stride 2 / pad 1 window is available with window=3, pad=1.
+    The output grid has the usual floor size, one larger where an odd size would otherwise
+    leave the last input row unpooled (no site is ever dropped). The 2^3 / stride 2 window
+    keeps exact equivariance under the 24 grid rotations when the grid size is even (odd
+    sizes break the symmetry of the blocks); the original's 3^3 / stride 2 / pad 1 window is
+    available with window=3, pad=1.
     """
     return build_rulebook(
         st.coords, st.mask, st.spatial_shape, window=window, stride=stride, pad=pad,

@@ -49,6 +49,13 @@ class SSConv(nn.Module):
         irreps_out = as_irreps(self.irreps_out, "irreps_out")
         kw = dict(band_limit=self.band_limit, parity=self.parity)
         n = num_basis(st.irreps, irreps_out, self.kernel_size, **kw)
+        if self.has_variable("params", "weights"):
+            have = self.get_variable("params", "weights").shape
+            if have != (n,):
+                raise ValueError(
+                    f"st.irreps {st.irreps} does not fit this layer's weights {have}: it was "
+                    f"initialised for other input irreps (-> {irreps_out})"
+                )
         w = self.param("weights", nn.initializers.normal(1.0), (n,), self.param_dtype)
         kernel = steerable_kernel(w, st.irreps, irreps_out, self.kernel_size, sigma=self.sigma,
                                   **kw)

@@ -26,6 +26,7 @@ from ssconv_jax.sparse import SparseTensor
 __all__ = ["DATAFLOWS", "apply_rulebook", "sparse_conv"]
 
 DATAFLOWS = ("gather_scatter", "segment_sum", "table")
+DEFAULT_DATAFLOW = "gather_scatter"
 
 
 def _gather(x, idx):
@@ -33,29 +34,79 @@ def _gather(x, idx):
     return x.at[idx].get(mode="fill", fill_value=0)
 
 
+#: Bytes of one gathered block of the "table" dataflow: (rows, W * C_in) with rows chosen so
+#: the block stays in cache (about 300 rows at 27 x 64 channels in f32) instead of
+#: materialising the whole (cap_out, W * C_in) gather.
+TABLE_BLOCK_BYTES = 2**21
+
+
+def _check(features, rulebook: Rulebook, kernel):
+    """Validate shapes; return (features, kernel (W, C_in, C_out)) in their common dtype."""
+    W = rulebook.num_offsets
+    c_in, c_out = kernel.shape[-2], kernel.shape[-1]
+    kernel = kernel.reshape(W, c_in, c_out)
+    if features.shape[-1] != c_in:
+        raise ValueError(f"features has {features.shape[-1]} channels, kernel expects {c_in}")
+    if features.shape[-2] != rulebook.in_capacity:
+        raise ValueError(
+            f"features has {features.shape[-2]} rows, rulebook was built for "
+            f"{rulebook.in_capacity}"
+        )
+    dtype = jnp.result_type(features.dtype, kernel.dtype)
+    return features.astype(dtype), kernel.astype(dtype)
+
+
+def _table(rows, neighbors, kernel):
+    """out[p] = sum_o rows[neighbors[p, o]] @ kernel[o]; ``rows`` ends with a zero row that the
+    "none" entries point at (indices past the end clip onto it).
+
+    Gathers and multiplies a block of output rows (``TABLE_BLOCK_BYTES`` of gathered input) per
+    ``lax.map`` step, so the block is consumed by the GEMM while it is still in cache.
+    """
+    n_out, W = neighbors.shape
+    c_in = rows.shape[-1]
+    k2 = kernel.reshape(W * c_in, kernel.shape[-1])
+    bs = max(1, min(n_out, TABLE_BLOCK_BYTES // (W * c_in * rows.dtype.itemsize)))
+    n_blk = -(-n_out // bs)
+    nb = jnp.pad(neighbors, ((0, n_blk * bs - n_out), (0, 0)), constant_values=rows.shape[0] - 1)
+
+    def block(idx):
+        return rows.at[idx].get(mode="clip").reshape(bs, W * c_in) @ k2
+
+    out = jax.lax.map(block, nb.reshape(n_blk, bs, W))
+    return out.reshape(n_blk * bs, -1)[:n_out]
+
+
+def _table_batched(features, rulebook: Rulebook, kernel):
+    """The "table" dataflow on a stacked batch, flattened: the batch index is folded into the
+    row index (sample b's rows start at b * (cap_in + 1), its last row is zero), so one blocked
+    gather + GEMM covers the whole batch instead of a vmapped one."""
+    features, kernel = _check(features, rulebook, kernel)
+    B, n_in, c_in = features.shape
+    rows = jnp.concatenate([features, jnp.zeros((B, 1, c_in), features.dtype)], axis=1)
+    shift = (jnp.arange(B, dtype=jnp.int32) * (n_in + 1))[:, None, None]
+    nbr = jnp.minimum(rulebook.neighbors, n_in) + shift  # (B, cap_out, W), none -> zero row
+    cap_out = nbr.shape[1]
+    out = _table(rows.reshape(B * (n_in + 1), c_in), nbr.reshape(B * cap_out, -1), kernel)
+    return jnp.where(rulebook.out_mask[..., None], out.reshape(B, cap_out, -1), 0)
+
+
 @functools.partial(jax.jit, static_argnames=("dataflow",))
-def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = "gather_scatter"):
+def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW):
     """Output features (cap_out, C_out) of features (cap_in, C_in) through ``rulebook``.
 
     ``kernel`` is (W, C_in, C_out) or (s, s, s, C_in, C_out); offset o of the rulebook uses
     kernel[o] (raster order). Rows that are not output sites come out as zeros.
     """
     if features.ndim == 3:  # stacked batch, shared kernel
+        if dataflow == "table":
+            return _table_batched(features, rulebook, kernel)
         return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
     W = rulebook.num_offsets
-    c_in, c_out = kernel.shape[-2], kernel.shape[-1]
-    kernel = kernel.reshape(W, c_in, c_out)
-    if features.shape[-1] != c_in:
-        raise ValueError(f"features has {features.shape[-1]} channels, kernel expects {c_in}")
-    if features.shape[0] != rulebook.in_capacity:
-        raise ValueError(
-            f"features has {features.shape[0]} rows, rulebook was built for "
-            f"{rulebook.in_capacity}"
-        )
+    c_out = kernel.shape[-1]
+    features, kernel = _check(features, rulebook, kernel)
+    dtype = features.dtype
     cap_out = rulebook.out_capacity
-    dtype = jnp.result_type(features.dtype, kernel.dtype)
-    features = features.astype(dtype)
-    kernel = kernel.astype(dtype)
     centre = W // 2 if rulebook.submanifold else None
     if dataflow == "gather_scatter":
         # lax.scan over offsets: one compiled body instead of W unrolled gathers / scatters
@@ -78,8 +129,8 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = "gather
         seg = rulebook.out_idx.reshape(-1)
         out = jax.ops.segment_sum(y, seg, num_segments=cap_out + 1)[:cap_out]
     elif dataflow == "table":
-        g = _gather(features, rulebook.neighbors)  # (cap_out, W, C_in)
-        out = g.reshape(cap_out, W * c_in) @ kernel.reshape(W * c_in, c_out)
+        rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
+        out = _table(rows, rulebook.neighbors, kernel)
     else:
         raise ValueError(f"dataflow must be one of {DATAFLOWS}, got {dataflow!r}")
     return jnp.where(rulebook.out_mask[:, None], out, 0)

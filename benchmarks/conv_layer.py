@@ -1,0 +1,541 @@
+"""Issue 2 benchmark: one SS-Conv layer on voxelised object surfaces, against dense baselines.
+
+Objects: trimesh primitives and composed shapes (box, cylinder, sphere, capsule, torus, mug,
+table, dumbbell), randomly rotated, scaled so the longest extent is 0.25-0.3 m, surface-sampled
+densely (``trimesh.sample.sample_surface``, 16 points per voxel face area) and quantised to the
+unique 5 mm voxels of a 0.32 m cube (64^3).
+
+Measured side by side (medians over repeats, after a warm-up call that compiles):
+
+(a) ours, submanifold, rulebook cached: every dataflow, on the stacked batch (B, capacity) and
+    on the flat batch (all objects in one SparseTensor, batch index folded into the x key with
+    one empty slab between objects);
+(b) ours including the rulebook build (and the rulebook build alone);
+(c) ST-Conv: the same kernel as ``lax.conv_general_dilated`` on the dense 64^3 grid, timed at a
+    small batch and scaled linearly to the full batch;
+(d) e3nn-jax's experimental ``voxel_convolution.ConvolutionFlax`` (same irreps, lmax 3
+    harmonics, 3^3 lattice), timed at a small batch and scaled;
+(e) spconv 2.x ``SubMConv3d`` on CPU (torch, one thread), same kernel: max error against ours,
+    time with its rulebook cached (indice_key) and the rulebook build (uncached - cached).
+
+Then sweeps (flat batch, default dataflow, 64 channels): time vs number of active sites and
+time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
+and ``conv_layer.png``.
+
+    python3 benchmarks/conv_layer.py --quick     # a few minutes
+    python3 benchmarks/conv_layer.py             # full (under ~15 min on 2 cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import trimesh  # noqa: E402
+from trimesh.transformations import random_rotation_matrix, rotation_matrix  # noqa: E402
+
+import ssconv_jax as ss  # noqa: E402
+from ssconv_jax.conv import DEFAULT_DATAFLOW  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+VOXEL = 0.005  # metres
+
+
+def log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------- objects
+def make_shapes() -> dict[str, trimesh.Trimesh]:
+    """Unit-size primitives and composed shapes (rescaled per sample)."""
+    tm = trimesh.creation
+    shapes = {
+        "box": tm.box(extents=(1.0, 0.45, 0.25)),
+        "cylinder": tm.cylinder(radius=0.14, height=1.0, sections=48),
+        "sphere": tm.icosphere(subdivisions=4, radius=0.5),
+        "capsule": tm.capsule(height=0.8, radius=0.1, count=[32, 32]),
+        "torus": tm.torus(major_radius=0.4, minor_radius=0.08),
+    }
+    body = tm.cylinder(radius=0.22, height=0.7, sections=48)
+    handle = tm.torus(major_radius=0.15, minor_radius=0.04)
+    handle.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0]))
+    handle.apply_translation([0.27, 0, 0])
+    shapes["mug"] = trimesh.util.concatenate([body, handle])
+    parts = [tm.box(extents=(1.0, 0.6, 0.05))]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            leg = tm.cylinder(radius=0.035, height=0.5)
+            leg.apply_translation([sx * 0.42, sy * 0.24, -0.27])
+            parts.append(leg)
+    shapes["table"] = trimesh.util.concatenate(parts)
+    bar = tm.cylinder(radius=0.05, height=0.7)
+    balls = [tm.icosphere(3, radius=0.16), tm.icosphere(3, radius=0.16)]
+    balls[0].apply_translation([0, 0, 0.38])
+    balls[1].apply_translation([0, 0, -0.38])
+    shapes["dumbbell"] = trimesh.util.concatenate([bar, *balls])
+    return shapes
+
+
+def voxelise(mesh, rng, grid=64, extent=(0.25, 0.3), density=16.0) -> np.ndarray:
+    """Unique voxel indices (N, 3) int32 of a randomly rotated, rescaled mesh surface."""
+    m = mesh.copy()
+    m.apply_transform(random_rotation_matrix(rng.random(3)))
+    m.apply_scale(rng.uniform(*extent) / m.extents.max())
+    m.apply_translation(-m.bounds.mean(0))
+    n = int(m.area / VOXEL**2 * density)
+    pts, _ = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(1 << 31)))
+    idx = np.floor(pts / VOXEL + grid / 2).astype(np.int64)
+    idx = idx[np.all((idx >= 0) & (idx < grid), axis=1)]
+    return np.unique(idx, axis=0).astype(np.int32)
+
+
+def neighbours_per_site(coords: np.ndarray) -> float:
+    keys = set(map(tuple, coords.tolist()))
+    r = (-1, 0, 1)
+    n = sum((x + a, y + b, z + c) in keys for (x, y, z) in keys for a in r for b in r for c in r)
+    return n / len(coords)
+
+
+# ------------------------------------------------------------------------- sparse tensors
+def round_up(n: int, m: int = 256) -> int:
+    return int(-(-n // m) * m)
+
+
+def stacked(objs, feats, grid, irreps, cap=None) -> ss.SparseTensor:
+    """(B, capacity) stacked batch, one object per sample."""
+    cap = cap or round_up(max(len(c) for c in objs))
+    sts = [ss.SparseTensor.from_coords(c, f, (grid,) * 3, irreps, capacity=cap)
+           for c, f in zip(objs, feats, strict=True)]
+    return jax.tree.map(lambda *x: jnp.stack(x), *sts)
+
+
+def flat(objs, feats, grid, irreps) -> ss.SparseTensor:
+    """All objects in one SparseTensor: object b at x + b * (grid + 1) (an empty slab between
+    objects, so 3^3 windows never reach across), rows in key order."""
+    coords = np.concatenate([c + np.array([b * (grid + 1), 0, 0], np.int32) for b, c in enumerate(objs)])
+    f = np.concatenate(feats)
+    n = len(coords)
+    shape = (len(objs) * (grid + 1), grid, grid)
+    return ss.SparseTensor.from_coords(coords, f, shape, irreps, capacity=round_up(n, 1024))
+
+
+# --------------------------------------------------------------------------------- timing
+def bench(fn, *args, repeats=5, warmup=1):
+    """Median / min seconds of fn(*args) (blocked) after ``warmup`` calls (compile)."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "repeats": repeats}
+
+
+def torch_bench(fn, repeats=5, warmup=1):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "repeats": repeats}
+
+
+def matmul_gflops(repeats: int) -> dict:
+    out = {}
+    mm = jax.jit(lambda a, b: a @ b)
+    for name, (m, k, n) in {"square_2048": (2048, 2048, 2048), "skinny_65536x64x64": (65536, 64, 64)}.items():
+        a = jax.random.normal(jax.random.key(0), (m, k), jnp.float32)
+        b = jax.random.normal(jax.random.key(1), (k, n), jnp.float32)
+        t = bench(mm, a, b, repeats=max(repeats, 3))
+        out[name] = {"shape": [m, k, n], **t, "gflops": 2 * m * k * n / t["median_s"] / 1e9}
+    return out
+
+
+# ------------------------------------------------------------------------------ baselines
+def st_conv(dense, kernel):
+    return jax.lax.conv_general_dilated(dense, kernel, (1, 1, 1), "SAME",
+                                        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+
+
+def e3nn_voxel_conv(irreps, dense, repeats):
+    import e3nn_jax as e3nn
+    from e3nn_jax.experimental.voxel_convolution import ConvolutionFlax
+
+    conv = ConvolutionFlax(irreps_out=e3nn.Irreps(irreps), irreps_sh=e3nn.Irreps("0e+1o+2e+3o"),
+                           diameter=3.0, num_radial_basis=2, steps=(1.0, 1.0, 1.0))
+    x = e3nn.IrrepsArray(e3nn.Irreps(irreps), dense)
+    params = conv.init(jax.random.key(0), x)
+    f = jax.jit(lambda p, a: conv.apply(p, a).array)
+    return bench(f, params, x, repeats=repeats)
+
+
+def spconv_check_and_time(objs, feats, grid, kernel, ours_rows, repeats):
+    """spconv SubMConv3d with our kernel: max |spconv - ours| and cached / uncached times."""
+    import spconv.pytorch as spconv
+    import torch
+
+    torch.set_num_threads(1)  # spconv 2.3.8 CPU gives wrong values with more threads
+    c_in, c_out = kernel.shape[-2], kernel.shape[-1]
+    bc = np.concatenate([np.concatenate([np.full((len(c), 1), b, np.int32), c], 1)
+                         for b, c in enumerate(objs)])
+    f = torch.from_numpy(np.concatenate(feats))
+    idx = torch.from_numpy(bc)
+    conv = spconv.SubMConv3d(c_in, c_out, 3, bias=False, indice_key="subm0")
+    with torch.no_grad():  # ours is DHWIO (kx, ky, kz, in, out); spconv wants (out, kx, ky, kz, in)
+        conv.weight.copy_(torch.from_numpy(np.ascontiguousarray(np.transpose(np.asarray(kernel),
+                                                                             (4, 0, 1, 2, 3)))))
+
+    def fresh():
+        return spconv.SparseConvTensor(f, idx, [grid] * 3, len(objs))
+
+    with torch.no_grad():
+        y = conv(fresh())
+        indice_dict = y.indice_dict
+        out = y.features.numpy()
+        err = float(np.abs(out - ours_rows).max())
+        scale = float(np.abs(ours_rows).max())
+        # sensitivity check: the spatially flipped kernel must NOT match
+        w0 = conv.weight.clone()
+        conv.weight.copy_(torch.flip(w0, dims=(1, 2, 3)))
+        err_flipped = float(np.abs(conv(fresh()).features.numpy() - ours_rows).max())
+        conv.weight.copy_(w0)
+
+        def cached():
+            x = fresh()
+            x.indice_dict = indice_dict
+            return conv(x)
+
+        def uncached():
+            return conv(fresh())
+
+        t_cached = torch_bench(cached, repeats)
+        t_uncached = torch_bench(uncached, repeats)
+    rb = max(t_uncached["median_s"] - t_cached["median_s"], 0.0)
+    return {"max_abs_err": err, "max_abs_err_flipped_kernel": err_flipped, "max_abs_out": scale,
+            "cached": t_cached, "uncached": t_uncached,
+            "rulebook_median_s": rb, "torch_threads": 1, "version": _version("spconv")}
+
+
+def _version(pkg: str) -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version(pkg)
+    except Exception:
+        return None
+
+
+# ------------------------------------------------------------------------------- sections
+def run_layer(mults, objs, args, rng, res) -> dict:
+    irreps = ss.steerable_irreps(mults)
+    import e3nn_jax as e3nn
+
+    C = e3nn.Irreps(irreps).dim
+    B = len(objs)
+    log(f"\n=== irreps {irreps} ({C} channels), batch {B} ===")
+    w = jnp.asarray(rng.standard_normal(ss.num_basis(irreps, irreps, 3)).astype(np.float32))
+    K = ss.steerable_kernel(w, irreps, irreps, 3)
+    feats = [rng.standard_normal((len(c), C)).astype(np.float32) for c in objs]
+    st_b = stacked(objs, feats, args.grid, irreps)
+    st_f = flat(objs, feats, args.grid, irreps)
+    rb_fn = jax.jit(lambda s: ss.conv_rulebook(s))
+    rb_b, rb_f = rb_fn(st_b), rb_fn(st_f)
+    pairs = int(np.asarray(rb_f.counts).sum())
+    assert pairs == int(np.asarray(rb_b.counts).sum())
+    n_sites = int(sum(len(c) for c in objs))
+    flops = 2.0 * pairs * C * C
+    out = {"irreps": str(irreps), "channels": C, "batch": B, "sites": n_sites, "pairs": pairs,
+           "flops": flops, "capacity_stacked": st_b.capacity, "capacity_flat": st_f.capacity,
+           "rulebook_overflow": bool(np.any(rb_b.overflow)) or bool(rb_f.overflow), "ours": {}}
+    reps = args.repeats
+    ref = None
+    for layout, st, rb in (("flat", st_f, rb_f), ("stacked", st_b, rb_b)):
+        for df in ss.DATAFLOWS:
+            if df == "segment_sum" and args.quick and layout == "stacked":
+                continue
+            f = jax.jit(lambda F, r, k, df=df: ss.apply_rulebook(F, r, k, df))
+            t = bench(f, st.features, rb, K, repeats=reps)
+            t["gflops"] = flops / t["median_s"] / 1e9
+            out["ours"][f"{layout}/{df}"] = t
+            log(f"  ours {layout:7s} {df:15s} cached rulebook: {t['median_s'] * 1e3:8.1f} ms "
+                f"(min {t['min_s'] * 1e3:.1f})  {t['gflops']:.1f} GFLOP/s")
+            if layout == "stacked" and df == DEFAULT_DATAFLOW:
+                y = np.asarray(f(st.features, rb, K))
+                ref = np.concatenate([y[b, : len(c)] for b, c in enumerate(objs)])
+    # (b) rulebook build, alone and with the conv
+    for layout, st in (("flat", st_f), ("stacked", st_b)):
+        t = bench(rb_fn, st, repeats=reps)
+        out["ours"][f"{layout}/rulebook"] = t
+        best = min((v for k, v in out["ours"].items() if k.startswith(layout + "/") and
+                    k.split("/")[1] in ss.DATAFLOWS), key=lambda v: v["median_s"])
+        best_df = [k for k, v in out["ours"].items() if v is best][0].split("/")[1]
+        g = jax.jit(lambda s, k, df=best_df: ss.sparse_conv(s, k, dataflow=df).features)
+        t2 = bench(g, st, K, repeats=reps)
+        t2["dataflow"] = best_df
+        out["ours"][f"{layout}/with_rulebook"] = t2
+        log(f"  ours {layout:7s} rulebook build {t['median_s'] * 1e3:8.1f} ms; conv incl. rulebook "
+            f"({best_df}) {t2['median_s'] * 1e3:8.1f} ms")
+    # (c) dense ST-Conv and (d) e3nn at a small batch, scaled linearly
+    nb = args.dense_batch
+    dense = stacked(objs[:nb], feats[:nb], args.grid, irreps).to_dense()
+    t = bench(jax.jit(st_conv), dense, K, repeats=max(1, reps // 2))
+    out["st_conv"] = {**t, "measured_batch": nb, "scaled_median_s": t["median_s"] * B / nb,
+                      "flops_dense": 2.0 * B * args.grid**3 * 27 * C * C}
+    log(f"  ST-Conv dense lax.conv 64^3 batch {nb}: {t['median_s'] * 1e3:.0f} ms -> scaled to batch {B}: "
+        f"{out['st_conv']['scaled_median_s']:.2f} s")
+    if not args.no_e3nn:
+        try:
+            t = e3nn_voxel_conv(irreps, dense, max(1, reps // 2))
+            out["e3nn"] = {**t, "measured_batch": nb, "scaled_median_s": t["median_s"] * B / nb}
+            log(f"  e3nn ConvolutionFlax batch {nb}: {t['median_s'] * 1e3:.0f} ms -> scaled: "
+                f"{out['e3nn']['scaled_median_s']:.2f} s")
+        except Exception as e:  # haiku missing etc.
+            out["e3nn"] = {"error": repr(e)}
+            log(f"  e3nn skipped: {e!r}")
+    if not args.no_spconv:
+        try:
+            out["spconv"] = spconv_check_and_time(objs, feats, args.grid, K, ref, reps)
+            s = out["spconv"]
+            log(f"  spconv SubMConv3d: max|spconv - ours| = {s['max_abs_err']:.2e} (|out| max "
+                f"{s['max_abs_out']:.1f}; flipped kernel: "
+                f"{s['max_abs_err_flipped_kernel']:.1f}); cached {s['cached']['median_s'] * 1e3:.1f} ms, "
+                f"uncached "
+                f"{s['uncached']['median_s'] * 1e3:.1f} ms, rulebook {s['rulebook_median_s'] * 1e3:.1f} ms")
+        except Exception as e:
+            out["spconv"] = {"error": repr(e)}
+            log(f"  spconv skipped: {e!r}")
+    res["layers"].append(out)
+    return out
+
+
+def sweep_sites(pool, args, rng, res):
+    irreps = ss.steerable_irreps((4, 4, 4, 4))
+    import e3nn_jax as e3nn
+
+    C = e3nn.Irreps(irreps).dim
+    K = ss.steerable_kernel(jnp.asarray(rng.standard_normal(ss.num_basis(irreps, irreps, 3)),
+                                        jnp.float32), irreps, irreps, 3)
+    mean = np.mean([len(c) for c in pool])
+    targets = [16e3, 64e3, 128e3] if args.quick else [16e3, 32e3, 64e3, 128e3, 192e3, 256e3]
+    log(f"\n=== time vs active sites (flat batch, {DEFAULT_DATAFLOW}, {C} ch) ===")
+    rows = []
+    for target in targets:
+        n_obj = max(1, int(round(target / mean)))
+        objs = [pool[i % len(pool)] for i in range(n_obj)]
+        feats = [rng.standard_normal((len(c), C)).astype(np.float32) for c in objs]
+        st = flat(objs, feats, args.grid, irreps)
+        rb_fn = jax.jit(lambda s: ss.conv_rulebook(s))
+        rb = rb_fn(st)
+        f = jax.jit(lambda F, r, k: ss.apply_rulebook(F, r, k))
+        t = bench(f, st.features, rb, K, repeats=args.sweep_repeats)
+        tr = bench(rb_fn, st, repeats=args.sweep_repeats)
+        n = int(st.num_active)
+        rows.append({"objects": n_obj, "sites": n, "pairs": int(np.asarray(rb.counts).sum()),
+                     "conv_median_s": t["median_s"], "rulebook_median_s": tr["median_s"]})
+        log(f"  {n_obj:3d} objects, {n:7d} sites: conv {t['median_s'] * 1e3:8.1f} ms "
+            f"({t['median_s'] / n * 1e9:.0f} ns/site), rulebook {tr['median_s'] * 1e3:7.1f} ms")
+    s = np.array([r["sites"] for r in rows], float)
+    for key in ("conv_median_s", "rulebook_median_s"):
+        y = np.array([r[key] for r in rows])
+        A = np.stack([s, np.ones_like(s)], 1)
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        pred = A @ coef
+        r2 = 1 - np.sum((y - pred) ** 2) / np.sum((y - y.mean()) ** 2)
+        res[f"sites_fit_{key}"] = {"slope_s_per_site": float(coef[0]), "intercept_s": float(coef[1]),
+                                   "r2": float(r2)}
+    res["sweep_sites"] = rows
+
+
+def sweep_grid(pool, args, rng, res):
+    irreps = ss.steerable_irreps((4, 4, 4, 4))
+    import e3nn_jax as e3nn
+
+    C = e3nn.Irreps(irreps).dim
+    K = ss.steerable_kernel(jnp.asarray(rng.standard_normal(ss.num_basis(irreps, irreps, 3)),
+                                        jnp.float32), irreps, irreps, 3)
+    objs64 = pool[: args.grid_objects]
+    feats = [rng.standard_normal((len(c), C)).astype(np.float32) for c in objs64]
+    grids = [64, 128] if args.quick else [64, 128, 256]
+    log(f"\n=== time vs grid size, {len(objs64)} objects fixed (flat batch, {DEFAULT_DATAFLOW}) ===")
+    rows = []
+    for g in grids:
+        objs = [c + (g - 64) // 2 for c in objs64]  # same voxels, centred in the larger grid
+        st = flat(objs, feats, g, irreps)
+        rb_fn = jax.jit(lambda s: ss.conv_rulebook(s))
+        rb = rb_fn(st)
+        f = jax.jit(lambda F, r, k: ss.apply_rulebook(F, r, k))
+        t = bench(f, st.features, rb, K, repeats=args.sweep_repeats)
+        tr = bench(rb_fn, st, repeats=args.sweep_repeats)
+        n = int(st.num_active)
+        rows.append({"grid": g, "sites": n, "conv_median_s": t["median_s"],
+                     "rulebook_median_s": tr["median_s"]})
+        log(f"  grid {g:3d}^3, {n} sites: conv {t['median_s'] * 1e3:8.1f} ms, rulebook "
+            f"{tr['median_s'] * 1e3:7.1f} ms")
+    res["sweep_grid"] = rows
+
+
+# --------------------------------------------------------------------------------- report
+def summarise(res) -> list[str]:
+    mm = res["matmul"]["square_2048"]["gflops"]
+    lines = [f"dense f32 matmul 2048^3: {mm:.1f} GFLOP/s; skinny (65536x64)@(64x64): "
+             f"{res['matmul']['skinny_65536x64x64']['gflops']:.1f} GFLOP/s",
+             "times are medians (ST-Conv / e3nn measured at a small batch and scaled linearly)"]
+    hdr = (f"{'layer':>5s} {'sites':>7s} {'pairs':>8s} {'ours best':>24s} {'GF/s':>6s} {'%mm':>5s} "
+           f"{'+rulebook':>9s} {'rulebook':>8s} {'ST-Conv':>8s} {'e3nn':>8s} {'spconv':>8s} "
+           f"{'spc rb':>7s} {'xST':>6s} {'xe3nn':>6s} {'/spc':>5s} {'rb/spc':>6s}")
+    lines.append(hdr)
+    summary = []
+    for L in res["layers"]:
+        ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
+        bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
+        t = best["median_s"]
+        lay = bk.split("/")[0]
+        with_rb = L["ours"][f"{lay}/with_rulebook"]["median_s"]
+        rb = L["ours"][f"{lay}/rulebook"]["median_s"]
+        st = L["st_conv"]["scaled_median_s"]
+        e3 = L.get("e3nn", {}).get("scaled_median_s", float("nan"))
+        sp = L.get("spconv", {}).get("cached", {}).get("median_s", float("nan"))
+        sprb = L.get("spconv", {}).get("rulebook_median_s", float("nan"))
+        gf = L["flops"] / t / 1e9
+        row = {"channels": L["channels"], "best": bk, "ours_s": t, "gflops": gf, "pct_matmul": gf / mm,
+               "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
+               "spconv_s": sp, "spconv_rulebook_s": sprb, "x_st_conv": st / t, "x_e3nn": e3 / t,
+               "ours_over_spconv": t / sp, "rulebook_over_spconv": rb / sprb}
+        summary.append(row)
+        lines.append(
+            f"{L['channels']:5d} {L['sites']:7d} {L['pairs']:8d} {bk + ' ' + f'{t * 1e3:.0f}ms':>24s} "
+            f"{gf:6.1f} {100 * gf / mm:4.0f}% {with_rb * 1e3:7.0f}ms {rb * 1e3:6.0f}ms {st:7.1f}s "
+            f"{e3:7.1f}s {sp * 1e3:6.0f}ms {sprb * 1e3:5.0f}ms {st / t:6.0f} {e3 / t:6.0f} "
+            f"{t / sp:5.2f} {rb / sprb:6.2f}")
+    res["summary"] = summary
+    lines.append("xST / xe3nn: how many times faster ours is; /spc: ours time over spconv's (cached); "
+                 "rb/spc: our rulebook build over spconv's")
+    return lines
+
+
+def plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5))
+    ax = axes[0]
+    labels, width = [], 0.8 / max(1, len(res["layers"]))
+    for i, L in enumerate(res["layers"]):
+        items = {k: v["median_s"] for k, v in L["ours"].items()}
+        items["ST-Conv (scaled)"] = L["st_conv"]["scaled_median_s"]
+        if "scaled_median_s" in L.get("e3nn", {}):
+            items["e3nn voxel (scaled)"] = L["e3nn"]["scaled_median_s"]
+        if "cached" in L.get("spconv", {}):
+            items["spconv cached"] = L["spconv"]["cached"]["median_s"]
+            items["spconv rulebook"] = L["spconv"]["rulebook_median_s"]
+        labels = list(items)
+        ax.barh(np.arange(len(items)) + i * width, list(items.values()), width,
+                label=f"{L['channels']} ch")
+    ax.set_yticks(np.arange(len(labels)) + width / 2, labels, fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds (median)")
+    ax.set_title(f"one SS-Conv layer, batch {res['config']['batch']}")
+    ax.legend()
+    if "sweep_sites" in res:
+        ax = axes[1]
+        s = [r["sites"] for r in res["sweep_sites"]]
+        ax.plot(s, [r["conv_median_s"] for r in res["sweep_sites"]], "o-", label="conv (cached rulebook)")
+        ax.plot(s, [r["rulebook_median_s"] for r in res["sweep_sites"]], "s-", label="rulebook build")
+        ax.set_xlabel("active sites (total)")
+        ax.set_ylabel("seconds")
+        ax.set_title("time vs active sites (64 ch)")
+        ax.legend()
+    if "sweep_grid" in res:
+        ax = axes[2]
+        g = [r["grid"] for r in res["sweep_grid"]]
+        ax.plot(g, [r["conv_median_s"] for r in res["sweep_grid"]], "o-", label="conv")
+        ax.plot(g, [r["rulebook_median_s"] for r in res["sweep_grid"]], "s-", label="rulebook")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(g, [f"{x}^3" for x in g])
+        ax.set_ylim(bottom=0)
+        ax.set_title(f"time vs grid size ({res['sweep_grid'][0]['sites']} sites)")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="few repeats, smaller sweeps (a few minutes)")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--grid", type=int, default=64)
+    p.add_argument("--mults", default="4,8", help="irreps multiplicities per layer: 4 -> (4,4,4,4)")
+    p.add_argument("--repeats", type=int, default=None, help="timed repeats (default 5, quick 3)")
+    p.add_argument("--dense-batch", type=int, default=1, help="batch for ST-Conv / e3nn (scaled)")
+    p.add_argument("--grid-objects", type=int, default=8, help="objects in the grid-size sweep")
+    p.add_argument("--no-spconv", action="store_true")
+    p.add_argument("--no-e3nn", action="store_true")
+    p.add_argument("--no-sweeps", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=os.path.join(RESULTS, "conv_layer.json"))
+    args = p.parse_args(argv)
+    args.repeats = args.repeats or (3 if args.quick else 5)
+    args.sweep_repeats = 2 if args.quick else 3
+    t0 = time.time()
+    rng = np.random.default_rng(args.seed)
+    res = {"config": {**vars(args)},
+           "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                       "processor": platform.processor(), "python": platform.python_version(),
+                       "jax": jax.__version__, "jax_backend": jax.default_backend(),
+                       "e3nn_jax": _version("e3nn-jax"), "torch": _version("torch"),
+                       "spconv": _version("spconv"),
+                       "date": datetime.datetime.now().isoformat(timespec="seconds"),
+                       "loadavg_start": list(os.getloadavg())},
+           "default_dataflow": DEFAULT_DATAFLOW, "layers": []}
+    log(f"ssconv_jax conv_layer benchmark ({'quick' if args.quick else 'full'}); jax {jax.__version__}, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    shapes = list(make_shapes().values())
+    n_pool = args.batch
+    log(f"voxelising {n_pool} objects ...")
+    pool = [voxelise(shapes[i % len(shapes)], rng, args.grid) for i in range(n_pool)]
+    objs = pool[: args.batch]
+    counts = [len(c) for c in objs]
+    nps = [neighbours_per_site(c) for c in objs[: len(shapes)]]
+    res["objects"] = {"names": [list(make_shapes())[i % len(shapes)] for i in range(args.batch)],
+                      "sites": counts, "total_sites": int(sum(counts)),
+                      "neighbours_per_site_first_shapes": nps}
+    log(f"  active sites per object: min {min(counts)}, median {int(np.median(counts))}, max {max(counts)}; "
+        f"total {sum(counts)}; neighbours per site (incl. itself) {np.mean(nps):.1f}")
+    log("dense matmul reference ...")
+    res["matmul"] = matmul_gflops(args.repeats)
+    for k, v in res["matmul"].items():
+        log(f"  matmul {k}: {v['gflops']:.1f} GFLOP/s")
+    for m in args.mults.split(","):
+        run_layer((int(m),) * 4, objs, args, rng, res)
+    if not args.no_sweeps:
+        sweep_sites(pool, args, rng, res)
+        sweep_grid(pool, args, rng, res)
+    res["machine"]["loadavg_end"] = list(os.getloadavg())
+    res["total_runtime_s"] = time.time() - t0
+    log("\n" + "\n".join(summarise(res)))
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(res, fh, indent=1, default=float)
+    png = os.path.splitext(args.out)[0] + ".png"
+    plot(res, png)
+    log(f"\nwrote {args.out} and {png} in {res['total_runtime_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -2,51 +2,56 @@
 
 The functional core (sparse tensors, rulebooks, steerable bases, sparse convolution, norm,
 gate, pooling, equivariance checks) is importable from here; Flax modules live in
-``ssconv_jax.nn``.
+``ssconv_jax.nn``, data tools in ``ssconv_jax.data``, metrics in ``ssconv_jax.metrics``.
+
+Names are loaded on first use (PEP 562), so ``import ssconv_jax.data...`` and the CLI do not pay
+for importing jax and e3nn-jax until they need them.
 """
 
-from ssconv_jax._checks import CapacityOverflowError
-from ssconv_jax.activation import gate, gate_irreps
-from ssconv_jax.basis import kernel_offsets, num_basis, steerable_basis, steerable_kernel
-from ssconv_jax.conv import DATAFLOWS, apply_rulebook, sparse_conv
-from ssconv_jax.equivariance import (
-    assert_equivariant,
-    basis_equivariance_error,
-    equivariance_error,
-    grid_rotations,
-    rotate_sparse,
-)
-from ssconv_jax.irreps import steerable_irreps
-from ssconv_jax.neighbors import Rulebook, build_rulebook, conv_rulebook, pool_rulebook
-from ssconv_jax.norm import field_statistics, normalize_fields
-from ssconv_jax.pool import avg_pool
-from ssconv_jax.sparse import SparseTensor
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "DATAFLOWS",
-    "CapacityOverflowError",
-    "Rulebook",
-    "SparseTensor",
-    "apply_rulebook",
-    "assert_equivariant",
-    "avg_pool",
-    "basis_equivariance_error",
-    "build_rulebook",
-    "conv_rulebook",
-    "equivariance_error",
-    "field_statistics",
-    "gate",
-    "gate_irreps",
-    "grid_rotations",
-    "kernel_offsets",
-    "normalize_fields",
-    "num_basis",
-    "pool_rulebook",
-    "rotate_sparse",
-    "sparse_conv",
-    "steerable_basis",
-    "steerable_irreps",
-    "steerable_kernel",
-]
+_EXPORTS = {
+    "CapacityOverflowError": "_checks",
+    "gate": "activation",
+    "gate_irreps": "activation",
+    "kernel_offsets": "basis",
+    "num_basis": "basis",
+    "steerable_basis": "basis",
+    "steerable_kernel": "basis",
+    "DATAFLOWS": "conv",
+    "apply_rulebook": "conv",
+    "sparse_conv": "conv",
+    "assert_equivariant": "equivariance",
+    "basis_equivariance_error": "equivariance",
+    "equivariance_error": "equivariance",
+    "grid_rotations": "equivariance",
+    "rotate_sparse": "equivariance",
+    "steerable_irreps": "irreps",
+    "Rulebook": "neighbors",
+    "build_rulebook": "neighbors",
+    "conv_rulebook": "neighbors",
+    "pool_rulebook": "neighbors",
+    "field_statistics": "norm",
+    "normalize_fields": "norm",
+    "avg_pool": "pool",
+    "SparseTensor": "sparse",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ssconv_jax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"ssconv_jax.{module}"), name)
+    globals()[name] = value  # cache: later lookups skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

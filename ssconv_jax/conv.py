@@ -128,6 +128,8 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
         y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)
         seg = rulebook.out_idx.reshape(-1)
         out = jax.ops.segment_sum(y, seg, num_segments=cap_out + 1)[:cap_out]
+        if centre is not None:  # submanifold: the centre has no pair list (the identity)
+            out = out + features @ kernel[centre]
     elif dataflow == "table":
         rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
         out = _table(rows, rulebook.neighbors, kernel)
@@ -144,7 +146,7 @@ def sparse_conv(
     *,
     rulebook: Rulebook | None = None,
     irreps_out=None,
-    dataflow: str = "gather_scatter",
+    dataflow: str = DEFAULT_DATAFLOW,
 ) -> SparseTensor:
     """Sparse convolution of ``st`` with a dense kernel (s, s, s, C_in, C_out) (DHWIO).
 

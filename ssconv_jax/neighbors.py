@@ -55,7 +55,9 @@ class Rulebook:
         overflow   () bool             output sites or pairs exceeded their capacity
 
     ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
-    offset is the identity (convolutions then skip its gather and scatter).
+    offset is the identity: convolutions do it as a plain matmul, and its pair list is left
+    empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
+    largest non-centre offset.
     """
 
     neighbors: jax.Array
@@ -207,6 +209,8 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
     found_t = found.T  # (W, cap_out)
     n_w = found_t.shape[0]
     counts = jnp.sum(found_t, axis=-1, dtype=jnp.int32)
+    if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
+        found_t = found_t.at[n_w // 2].set(False)  # gets no pair list (and cannot overflow)
     slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
     slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
     rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
@@ -215,7 +219,7 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
     buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
     buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
     in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
-    overflow = site_overflow | jnp.any(counts > pcap)
+    overflow = site_overflow | jnp.any(jnp.sum(found_t, axis=-1) > pcap)
     return Rulebook(
         neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
         window, stride, pad, submanifold, n_in, in_shape, out_shape,

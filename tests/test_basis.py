@@ -111,3 +111,19 @@ def test_bad_arguments_name_themselves():
         sj.steerable_kernel(jnp.zeros(3), "0e", "0e")
     with pytest.raises(ValueError, match="band_limit"):
         sj.num_basis("0e", "0e", band_limit=(0, 1, 2))
+
+
+def test_parity_basis_is_o3_equivariant_and_so3_basis_is_not():
+    R = e3nn.rand_matrix(jax.random.PRNGKey(5), ())
+    M = -R  # an improper rotation (det -1)
+    x = jax.random.normal(jax.random.PRNGKey(6), (16, 3))
+    ir_in, ir_out = e3nn.Irreps("1x0e+1x1o+1x2e"), e3nn.Irreps("1x0e+1x1o+1x2e")
+
+    def err(parity):
+        b = sj.steerable_basis(ir_in, ir_out, x, parity=parity)
+        bm = sj.steerable_basis(ir_in, ir_out, x @ M.T, parity=parity)
+        pred = jnp.einsum("ab,...bc,dc->...ad", ir_out.D_from_matrix(M), b, ir_in.D_from_matrix(M))
+        return float(jnp.max(jnp.abs(bm - pred)))
+
+    assert err(True) < 1e-5
+    assert err(False) > 1e-2  # the SO(3) basis (the paper's) ignores parity

@@ -9,6 +9,7 @@ import flax.linen as nn
 from ssconv_jax._checks import as_irreps
 from ssconv_jax.activation import gate, gate_irreps
 from ssconv_jax.basis import DEFAULT_SIGMA
+from ssconv_jax.conv import DEFAULT_DATAFLOW
 from ssconv_jax.neighbors import Rulebook
 from ssconv_jax.nn.conv import SSConv
 from ssconv_jax.nn.dropout import FieldDropout
@@ -33,7 +34,7 @@ class SSConvBlock(nn.Module):
     band_limit: Sequence[int] | None = None
     sigma: float = DEFAULT_SIGMA
     momentum: float = 0.99
-    dataflow: str = "gather_scatter"
+    dataflow: str = DEFAULT_DATAFLOW
 
     @nn.compact
     def __call__(self, st: SparseTensor, rulebook: Rulebook | None = None,

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from ssconv_jax._checks import as_irreps
 from ssconv_jax.basis import DEFAULT_SIGMA, num_basis, steerable_kernel
-from ssconv_jax.conv import sparse_conv
+from ssconv_jax.conv import DEFAULT_DATAFLOW, sparse_conv
 from ssconv_jax.neighbors import Rulebook
 from ssconv_jax.sparse import SparseTensor
 
@@ -41,7 +41,7 @@ class SSConv(nn.Module):
     band_limit: Sequence[int] | None = None
     sigma: float = DEFAULT_SIGMA
     use_bias: bool = False
-    dataflow: str = "gather_scatter"
+    dataflow: str = DEFAULT_DATAFLOW
     param_dtype: jnp.dtype = jnp.float32
 
     @nn.compact

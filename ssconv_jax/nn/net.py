@@ -6,6 +6,7 @@ from typing import Sequence
 
 import flax.linen as nn
 
+from ssconv_jax.conv import DEFAULT_DATAFLOW
 from ssconv_jax.neighbors import conv_rulebook
 from ssconv_jax.nn.block import SSConvBlock
 from ssconv_jax.nn.pool import AvgPool
@@ -31,7 +32,7 @@ class SSConvNet(nn.Module):
     pool_last: bool = True
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
-    dataflow: str = "gather_scatter"
+    dataflow: str = DEFAULT_DATAFLOW
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:

@@ -87,14 +87,21 @@ def make_shapes() -> dict[str, trimesh.Trimesh]:
     return shapes
 
 
-def voxelise(mesh, rng, grid=64, extent=(0.25, 0.3), density=16.0) -> np.ndarray:
-    """Unique voxel indices (N, 3) int32 of a randomly rotated, rescaled mesh surface."""
+def voxelise(mesh, rng, grid=64, extent=(0.25, 0.3), density=16.0, visible=True) -> np.ndarray:
+    """Unique voxel indices (N, 3) int32 of a randomly rotated, rescaled mesh surface.
+
+    ``visible``: keep only the camera-facing half (face normals against the +z viewing
+    direction), which is what a depth camera, and so the pose networks, actually see; the
+    whole closed surface (``visible=False``) has about twice the sites.
+    """
     m = mesh.copy()
     m.apply_transform(random_rotation_matrix(rng.random(3)))
     m.apply_scale(rng.uniform(*extent) / m.extents.max())
     m.apply_translation(-m.bounds.mean(0))
     n = int(m.area / VOXEL**2 * density)
-    pts, _ = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(1 << 31)))
+    pts, faces = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(1 << 31)))
+    if visible:
+        pts = pts[m.face_normals[faces][:, 2] < 0]
     idx = np.floor(pts / VOXEL + grid / 2).astype(np.int64)
     idx = idx[np.all((idx >= 0) & (idx < grid), axis=1)]
     return np.unique(idx, axis=0).astype(np.int32)
@@ -261,11 +268,19 @@ def run_layer(mults, objs, args, rng, res) -> dict:
     out = {"irreps": str(irreps), "channels": C, "batch": B, "sites": n_sites, "pairs": pairs,
            "flops": flops, "capacity_stacked": st_b.capacity, "capacity_flat": st_f.capacity,
            "rulebook_overflow": bool(np.any(rb_b.overflow)) or bool(rb_f.overflow), "ours": {}}
+    # per-offset pair lists compacted to the largest non-centre offset (the centre of a
+    # submanifold rulebook is the identity and has no list): less padded work per offset
+    tight = ss.tight_pair_capacity(rb_f)
+    rb_t = jax.jit(lambda s: ss.conv_rulebook(s, pair_capacity=tight))(st_f)
+    out["pair_capacity_tight"] = tight
+    out["rulebook_overflow"] = out["rulebook_overflow"] or bool(rb_t.overflow)
     reps = args.repeats
     ref = None
-    for layout, st, rb in (("flat", st_f, rb_f), ("stacked", st_b, rb_b)):
+    for layout, st, rb in (("flat", st_f, rb_f), ("flat-tight", st_f, rb_t), ("stacked", st_b, rb_b)):
         for df in ss.DATAFLOWS:
             if df == "segment_sum" and args.quick and layout == "stacked":
+                continue
+            if layout == "flat-tight" and df == "table":  # the table does not use pair lists
                 continue
             f = jax.jit(lambda F, r, k, df=df: ss.apply_rulebook(F, r, k, df))
             t = bench(f, st.features, rb, K, repeats=reps)
@@ -403,7 +418,7 @@ def summarise(res) -> list[str]:
         ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
         bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
         t = best["median_s"]
-        lay = bk.split("/")[0]
+        lay = bk.split("/")[0].split("-")[0]  # "flat-tight" shares flat's rulebook timings
         with_rb = L["ours"][f"{lay}/with_rulebook"]["median_s"]
         rb = L["ours"][f"{lay}/rulebook"]["median_s"]
         st = L["st_conv"]["scaled_median_s"]
@@ -487,6 +502,9 @@ def main(argv=None):
     p.add_argument("--no-spconv", action="store_true")
     p.add_argument("--no-e3nn", action="store_true")
     p.add_argument("--no-sweeps", action="store_true")
+    p.add_argument("--surface", choices=("visible", "closed"), default="visible",
+                   help="voxelise the camera-facing half of each surface (default, what a depth "
+                        "camera sees) or the whole closed surface")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(RESULTS, "conv_layer.json"))
     args = p.parse_args(argv)
@@ -508,7 +526,8 @@ def main(argv=None):
     shapes = list(make_shapes().values())
     n_pool = args.batch
     log(f"voxelising {n_pool} objects ...")
-    pool = [voxelise(shapes[i % len(shapes)], rng, args.grid) for i in range(n_pool)]
+    pool = [voxelise(shapes[i % len(shapes)], rng, args.grid, visible=args.surface == "visible")
+            for i in range(n_pool)]
     objs = pool[: args.batch]
     counts = [len(c) for c in objs]
     nps = [neighbours_per_site(c) for c in objs[: len(shapes)]]

@@ -35,6 +35,7 @@ _EXPORTS = {
     "build_rulebook": "neighbors",
     "conv_rulebook": "neighbors",
     "pool_rulebook": "neighbors",
+    "tight_pair_capacity": "neighbors",
     "field_statistics": "norm",
     "normalize_fields": "norm",
     "avg_pool": "pool",

@@ -34,6 +34,7 @@ __all__ = [
     "conv_rulebook",
     "pool_rulebook",
     "build_rulebook",
+    "tight_pair_capacity",
     "window_offsets",
 ]
 
@@ -253,6 +254,22 @@ def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, 
         cols.append(jnp.where(ok, order[p], n_in))
         pos = pos + hit  # now the insertion point of k0 + dz + 1
     return jnp.stack(cols, axis=-1).reshape(out_coords.shape[0], -1).astype(jnp.int32)
+
+
+def tight_pair_capacity(rulebook: Rulebook, margin: float = 1.0, multiple: int = 256) -> int:
+    """A per-offset ``pair_capacity`` that fits this (concrete) rulebook's pair lists.
+
+    The largest list (over offsets, and over samples of a stacked batch) times ``margin``,
+    rounded up to ``multiple``. Pair lists are padded to the capacity, so the default (the row
+    capacity) does up to ~2x the needed work on surface data; size with this on a few
+    representative inputs (with a margin) and pass it to ``conv_rulebook`` in the training loop.
+    A too small value is never silent: it sets the overflow flag.
+    """
+    counts = np.asarray(rulebook.counts)
+    if rulebook.submanifold:  # the centre has no pair list
+        counts = np.delete(counts, rulebook.num_offsets // 2, axis=-1)
+    need = int(np.ceil(int(counts.max(initial=0)) * float(margin)))
+    return max(multiple, -(-need // multiple) * multiple)
 
 
 def conv_rulebook(

@@ -71,6 +71,8 @@ def test_tight_pair_capacity_for_submanifold():
     centre = 13
     largest = int(np.max(np.delete(np.asarray(rb.counts), centre)))
     assert largest < int(st.num_active)  # the centre (identity) is the largest list
+    assert sj.tight_pair_capacity(rb, multiple=1) == largest
+    assert sj.tight_pair_capacity(rb, margin=1.5, multiple=8) % 8 == 0
     tight = sj.conv_rulebook(st, pair_capacity=largest)
     assert tight.pair_capacity == largest and not bool(tight.overflow)
     K = np.random.default_rng(0).normal(size=(3, 3, 3, 2, 2)).astype(np.float32)

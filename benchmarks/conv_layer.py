@@ -16,7 +16,7 @@ Measured side by side (medians over repeats, after a warm-up call that compiles)
 (d) e3nn-jax's experimental ``voxel_convolution.ConvolutionFlax`` (same irreps, lmax 3
     harmonics, 3^3 lattice), timed at a small batch and scaled;
 (e) spconv 2.x ``SubMConv3d`` on CPU (torch, one thread), same kernel: max error against ours,
-    time with its rulebook cached (indice_key) and the rulebook build (uncached - cached).
+    time with its rulebook cached (indice_key), uncached, and its rulebook op (get_indice_pairs) alone.
 
 Then sweeps (flat batch, default dataflow, 64 channels): time vs number of active sites and
 time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
@@ -229,12 +229,20 @@ def spconv_check_and_time(objs, feats, grid, kernel, ours_rows, repeats):
         def uncached():
             return conv(fresh())
 
+        def rulebook():  # what an uncached call builds first: spconv's own rulebook op
+            import spconv.pytorch.ops as ops
+
+            return ops.get_indice_pairs(idx, len(objs), [grid] * 3, conv.algo, [3] * 3, [1] * 3,
+                                        [1] * 3, [1] * 3, [0] * 3, subm=True)
+
         t_cached = torch_bench(cached, repeats)
         t_uncached = torch_bench(uncached, repeats)
-    rb = max(t_uncached["median_s"] - t_cached["median_s"], 0.0)
+        t_rulebook = torch_bench(rulebook, repeats)
+    rb = t_rulebook["median_s"]
     return {"max_abs_err": err, "max_abs_err_flipped_kernel": err_flipped, "max_abs_out": scale,
             "cached": t_cached, "uncached": t_uncached,
-            "rulebook_median_s": rb, "torch_threads": 1, "version": _version("spconv")}
+            "rulebook_median_s": rb, "rulebook": t_rulebook, "torch_threads": 1,
+            "version": _version("spconv")}
 
 
 def _version(pkg: str) -> str | None:

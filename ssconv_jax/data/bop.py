@@ -23,10 +23,11 @@ import numpy as np
 
 from ssconv_jax.data.errors import DatasetFormatError
 from ssconv_jax.data.sample import (
-    EmptySampleError,
+    ObjectDataset,
     ObjectModelInfo,
     ObjectSample,
     as_matrix,
+    check_choice,
     check_rotation,
     make_sample,
     read_json,
@@ -121,7 +122,7 @@ def read_scene_camera(path: str) -> dict[int, tuple[np.ndarray, float]]:
     return out
 
 
-class BopDataset:
+class BopDataset(ObjectDataset):
     """Annotated objects of one split of a BOP dataset, as :class:`ObjectSample`.
 
     Args:
@@ -137,10 +138,8 @@ class BopDataset:
 
     def __init__(self, root, split: str = "test", obj_ids=None, scene_ids=None,
                  mask: str = "visib", min_visib_fract: float = 0.0, on_empty: str = "raise"):
-        if mask not in ("visib", "full"):
-            raise ValueError(f"mask: expected 'visib' or 'full', got {mask!r}")
-        if on_empty not in ("raise", "skip"):
-            raise ValueError(f"on_empty: expected 'raise' or 'skip', got {on_empty!r}")
+        check_choice("mask", mask, ("visib", "full"))
+        check_choice("on_empty", on_empty, ("raise", "skip"))
         self.root = os.fspath(root)
         self.split = split
         self.mask_kind = mask
@@ -239,9 +238,6 @@ class BopDataset:
                             for a in anns],
         }
 
-    def __len__(self) -> int:
-        return len(self.index)
-
     def __getitem__(self, i: int) -> ObjectSample:
         a = self.index[i]
         paths = self.image_paths(a.scene_id, a.im_id)
@@ -252,14 +248,6 @@ class BopDataset:
         K, scale = self.camera(a.scene_id, a.im_id)
         return make_sample(rgb, depth, mask, K, scale, a.R, a.t, self.model(a.obj_id),
                            a.scene_id, a.im_id, a.gt_id, mpath)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            try:
-                yield self[i]
-            except EmptySampleError:
-                if self.on_empty == "raise":
-                    raise
 
 
 def _visib(info: dict, im_id: int, gt_id: int, sdir: str) -> float:

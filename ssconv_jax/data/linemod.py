@@ -21,10 +21,11 @@ import os
 from ssconv_jax.data.errors import DatasetFormatError
 from ssconv_jax.data.linemod_meta import LINEMOD_13, LINEMOD_SYMMETRIC
 from ssconv_jax.data.sample import (
-    EmptySampleError,
+    ObjectDataset,
     ObjectModelInfo,
     ObjectSample,
     as_matrix,
+    check_choice,
     check_rotation,
     make_sample,
     read_ply_vertices_mm,
@@ -58,7 +59,7 @@ def _int_keyed(d, path: str, what: str) -> dict[int, object]:
         raise DatasetFormatError(path, f"{what}: keys must be frame numbers") from None
 
 
-class LinemodDataset:
+class LinemodDataset(ObjectDataset):
     """LineMOD objects (DenseFusion layout) as :class:`ObjectSample`.
 
     Args:
@@ -74,12 +75,9 @@ class LinemodDataset:
 
     def __init__(self, root, split: str = "test", obj_ids=LINEMOD_13, mask_source: str = "gt",
                  symmetric_ids=LINEMOD_SYMMETRIC, on_empty: str = "raise"):
-        if split not in ("train", "test"):
-            raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
-        if mask_source not in ("gt", "segnet"):
-            raise ValueError(f"mask_source: expected 'gt' or 'segnet', got {mask_source!r}")
-        if on_empty not in ("raise", "skip"):
-            raise ValueError(f"on_empty: expected 'raise' or 'skip', got {on_empty!r}")
+        check_choice("split", split, ("train", "test"))
+        check_choice("mask_source", mask_source, ("gt", "segnet"))
+        check_choice("on_empty", on_empty, ("raise", "skip"))
         self.root = os.fspath(root)
         self.split = split
         self.mask_source = mask_source
@@ -171,9 +169,6 @@ class LinemodDataset:
                                 f"{frame:04d}_label.png")
         return os.path.join(self.folder(obj_id), "mask", f"{frame:04d}.png")
 
-    def __len__(self) -> int:
-        return len(self.index)
-
     def __getitem__(self, i: int) -> ObjectSample:
         obj_id, frame, gt_id = self.index[i]
         folder = self.folder(obj_id)
@@ -185,12 +180,4 @@ class LinemodDataset:
         K, scale = self._cam[obj_id][frame]
         return make_sample(rgb, depth, mask, K, scale, R, t, self.model(obj_id), obj_id, frame,
                            gt_id, mpath)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            try:
-                yield self[i]
-            except EmptySampleError:
-                if self.on_empty == "raise":
-                    raise
 

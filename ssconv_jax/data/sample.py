@@ -198,3 +198,32 @@ def make_sample(rgb, depth, mask, K, depth_scale, R, t, model: ObjectModelInfo, 
         model_points=model.points, diameter=float(model.diameter),
         symmetric=bool(model.symmetric), scene_id=int(scene_id), im_id=int(im_id),
         gt_id=int(gt_id), K=np.asarray(K, np.float32))
+
+
+def check_choice(name: str, value, options: tuple) -> None:
+    """ValueError naming the argument unless ``value`` is one of ``options``."""
+    if value not in options:
+        expected = " or ".join(repr(o) for o in options)
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+class ObjectDataset:
+    """Shared behaviour of the readers: ``self.index`` lists the annotations, ``self[i]`` reads
+    one ``ObjectSample``; iteration skips empty masks when ``on_empty == "skip"``."""
+
+    index: list
+    on_empty: str = "raise"
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> ObjectSample:  # pragma: no cover - each reader defines it
+        raise NotImplementedError
+
+    def __iter__(self):
+        for i in range(len(self)):
+            try:
+                yield self[i]
+            except EmptySampleError:
+                if self.on_empty == "raise":
+                    raise

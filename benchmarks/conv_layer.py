@@ -299,7 +299,10 @@ def run_layer(mults, objs, args, rng, res) -> dict:
             if layout == "stacked" and df == DEFAULT_DATAFLOW:
                 y = np.asarray(f(st.features, rb, K))
                 ref = np.concatenate([y[b, : len(c)] for b, c in enumerate(objs)])
-    # (b) rulebook build, alone and with the conv
+    # (b) rulebook build, alone and with the conv (the tight lists cost a compaction pass)
+    t = bench(jax.jit(lambda s: ss.conv_rulebook(s, pair_capacity=tight)), st_f, repeats=reps)
+    out["ours"]["flat-tight/rulebook"] = t
+    log(f"  ours flat-tight rulebook build {t['median_s'] * 1e3:8.1f} ms (pair_capacity {tight})")
     for layout, st in (("flat", st_f), ("stacked", st_b)):
         t = bench(rb_fn, st, repeats=reps)
         out["ours"][f"{layout}/rulebook"] = t
@@ -419,7 +422,7 @@ def summarise(res) -> list[str]:
              "times are medians (ST-Conv / e3nn measured at a small batch and scaled linearly)"]
     hdr = (f"{'layer':>5s} {'sites':>7s} {'pairs':>8s} {'ours best':>24s} {'GF/s':>6s} {'%mm':>5s} "
            f"{'+rulebook':>9s} {'rulebook':>8s} {'ST-Conv':>8s} {'e3nn':>8s} {'spconv':>8s} "
-           f"{'spc rb':>7s} {'xST':>6s} {'xe3nn':>6s} {'/spc':>5s} {'rb/spc':>6s}")
+           f"{'spc rb':>7s} {'xST':>6s} {'xe3nn':>6s} {'/spc':>5s} {'rb/spc':>6s} {'tight rb/spc':>12s}")
     lines.append(hdr)
     summary = []
     for L in res["layers"]:
@@ -429,6 +432,7 @@ def summarise(res) -> list[str]:
         lay = bk.split("/")[0].split("-")[0]  # "flat-tight" shares flat's rulebook timings
         with_rb = L["ours"][f"{lay}/with_rulebook"]["median_s"]
         rb = L["ours"][f"{lay}/rulebook"]["median_s"]
+        rb_tight = L["ours"].get("flat-tight/rulebook", {}).get("median_s", float("nan"))
         st = L["st_conv"]["scaled_median_s"]
         e3 = L.get("e3nn", {}).get("scaled_median_s", float("nan"))
         sp = L.get("spconv", {}).get("cached", {}).get("median_s", float("nan"))
@@ -437,16 +441,18 @@ def summarise(res) -> list[str]:
         row = {"channels": L["channels"], "best": bk, "ours_s": t, "gflops": gf, "pct_matmul": gf / mm,
                "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
                "spconv_s": sp, "spconv_rulebook_s": sprb, "x_st_conv": st / t, "x_e3nn": e3 / t,
-               "ours_over_spconv": t / sp, "rulebook_over_spconv": rb / sprb}
+               "ours_over_spconv": t / sp, "rulebook_over_spconv": rb / sprb,
+               "rulebook_tight_s": rb_tight, "rulebook_tight_over_spconv": rb_tight / sprb}
         summary.append(row)
         lines.append(
             f"{L['channels']:5d} {L['sites']:7d} {L['pairs']:8d} {bk + ' ' + f'{t * 1e3:.0f}ms':>24s} "
             f"{gf:6.1f} {100 * gf / mm:4.0f}% {with_rb * 1e3:7.0f}ms {rb * 1e3:6.0f}ms {st:7.1f}s "
             f"{e3:7.1f}s {sp * 1e3:6.0f}ms {sprb * 1e3:5.0f}ms {st / t:6.0f} {e3 / t:6.0f} "
-            f"{t / sp:5.2f} {rb / sprb:6.2f}")
+            f"{t / sp:5.2f} {rb / sprb:6.2f} {rb_tight / sprb:12.2f}")
     res["summary"] = summary
     lines.append("xST / xe3nn: how many times faster ours is; /spc: ours time over spconv's (cached); "
-                 "rb/spc: our rulebook build over spconv's")
+                 "rb/spc: our rulebook build (default full-length pair lists) over spconv's; "
+                 "tight rb/spc: the same with the tight, compacted lists of 'ours best'")
     return lines
 
 

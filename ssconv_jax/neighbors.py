@@ -49,12 +49,15 @@ class Rulebook:
     Arrays (one sample; vmap adds a leading batch axis)::
 
         neighbors  (cap_out, W) int32  input row feeding output row p via offset o; in_capacity = none
-        in_idx     (W, P) int32        per offset, compacted input rows (in_capacity on padding)
-        out_idx    (W, P) int32        per offset, compacted output rows, ascending (cap_out on padding)
+        in_idx     (W, P) int32        per offset, input rows (in_capacity on padding)
+        out_idx    (W, P) int32        per offset, output rows, valid ones ascending (cap_out on padding)
         counts     (W,) int32          valid pairs per offset
         out_coords (cap_out, 3) int32, out_mask (cap_out,) bool: the output sites
         overflow   () bool             output sites or pairs exceeded their capacity
 
+    Pair lists are compacted (valid pairs first) when ``pair_capacity`` is below the output
+    capacity; at the default full length they are the table's columns (same work, no
+    compaction cost), padding interleaved. Either way valid output rows ascend per offset.
     ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
     offset is the identity: convolutions do it as a plain matmul, and its pair list is left
     empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
@@ -212,14 +215,20 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
     counts = jnp.sum(found_t, axis=-1, dtype=jnp.int32)
     if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
         found_t = found_t.at[n_w // 2].set(False)  # gets no pair list (and cannot overflow)
-    slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
-    slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
     rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
-    w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
-    pairs = jnp.stack([neighbors.T, rows], axis=-1)  # (W, cap_out, 2)
-    buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
-    buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
-    in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
+    if pcap == out_cap:
+        # lists as long as the table: compaction would only reorder them, so use the table's
+        # columns directly (padding entries interleaved, valid output rows still ascending)
+        in_idx = jnp.where(found_t, neighbors.T, n_in)
+        out_idx = jnp.where(found_t, rows, out_cap)
+    else:
+        slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
+        slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
+        w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
+        pairs = jnp.stack([neighbors.T, rows], axis=-1)  # (W, cap_out, 2)
+        buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
+        buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
+        in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
     overflow = site_overflow | jnp.any(jnp.sum(found_t, axis=-1) > pcap)
     return Rulebook(
         neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,

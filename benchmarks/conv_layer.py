@@ -348,13 +348,29 @@ def run_layer(mults, objs, args, rng, res) -> dict:
     return out
 
 
-def sweep_sites(pool, args, rng, res):
+def _sweep_kernel(rng):
+    """The 64-channel (4,4,4,4) steerable kernel both sweeps time."""
     irreps = ss.steerable_irreps((4, 4, 4, 4))
-    import e3nn_jax as e3nn
-
-    C = e3nn.Irreps(irreps).dim
     K = ss.steerable_kernel(jnp.asarray(rng.standard_normal(ss.num_basis(irreps, irreps, 3)),
                                         jnp.float32), irreps, irreps, 3)
+    return irreps, irreps.dim, K
+
+
+_RULEBOOK = jax.jit(lambda s: ss.conv_rulebook(s))
+_CONV = jax.jit(lambda F, r, k: ss.apply_rulebook(F, r, k))
+
+
+def _time_point(st, K, repeats) -> dict:
+    """One sweep point: median conv time with a cached rulebook, and the rulebook build."""
+    rb = _RULEBOOK(st)
+    t = bench(_CONV, st.features, rb, K, repeats=repeats)
+    tr = bench(_RULEBOOK, st, repeats=repeats)
+    return {"sites": int(st.num_active), "pairs": int(np.asarray(rb.counts).sum()),
+            "conv_median_s": t["median_s"], "rulebook_median_s": tr["median_s"]}
+
+
+def sweep_sites(pool, args, rng, res):
+    irreps, C, K = _sweep_kernel(rng)
     mean = np.mean([len(c) for c in pool])
     targets = [16e3, 64e3, 128e3] if args.quick else [16e3, 32e3, 64e3, 128e3, 192e3, 256e3]
     log(f"\n=== time vs active sites (flat batch, {DEFAULT_DATAFLOW}, {C} ch) ===")
@@ -363,17 +379,11 @@ def sweep_sites(pool, args, rng, res):
         n_obj = max(1, int(round(target / mean)))
         objs = [pool[i % len(pool)] for i in range(n_obj)]
         feats = [rng.standard_normal((len(c), C)).astype(np.float32) for c in objs]
-        st = flat(objs, feats, args.grid, irreps)
-        rb_fn = jax.jit(lambda s: ss.conv_rulebook(s))
-        rb = rb_fn(st)
-        f = jax.jit(lambda F, r, k: ss.apply_rulebook(F, r, k))
-        t = bench(f, st.features, rb, K, repeats=args.sweep_repeats)
-        tr = bench(rb_fn, st, repeats=args.sweep_repeats)
-        n = int(st.num_active)
-        rows.append({"objects": n_obj, "sites": n, "pairs": int(np.asarray(rb.counts).sum()),
-                     "conv_median_s": t["median_s"], "rulebook_median_s": tr["median_s"]})
-        log(f"  {n_obj:3d} objects, {n:7d} sites: conv {t['median_s'] * 1e3:8.1f} ms "
-            f"({t['median_s'] / n * 1e9:.0f} ns/site), rulebook {tr['median_s'] * 1e3:7.1f} ms")
+        r = {"objects": n_obj, **_time_point(flat(objs, feats, args.grid, irreps), K, args.sweep_repeats)}
+        rows.append(r)
+        n = r["sites"]
+        log(f"  {n_obj:3d} objects, {n:7d} sites: conv {r['conv_median_s'] * 1e3:8.1f} ms "
+            f"({r['conv_median_s'] / n * 1e9:.0f} ns/site), rulebook {r['rulebook_median_s'] * 1e3:7.1f} ms")
     s = np.array([r["sites"] for r in rows], float)
     for key in ("conv_median_s", "rulebook_median_s"):
         y = np.array([r[key] for r in rows])
@@ -387,12 +397,7 @@ def sweep_sites(pool, args, rng, res):
 
 
 def sweep_grid(pool, args, rng, res):
-    irreps = ss.steerable_irreps((4, 4, 4, 4))
-    import e3nn_jax as e3nn
-
-    C = e3nn.Irreps(irreps).dim
-    K = ss.steerable_kernel(jnp.asarray(rng.standard_normal(ss.num_basis(irreps, irreps, 3)),
-                                        jnp.float32), irreps, irreps, 3)
+    irreps, C, K = _sweep_kernel(rng)
     objs64 = pool[: args.grid_objects]
     feats = [rng.standard_normal((len(c), C)).astype(np.float32) for c in objs64]
     grids = [64, 128] if args.quick else [64, 128, 256]
@@ -400,17 +405,10 @@ def sweep_grid(pool, args, rng, res):
     rows = []
     for g in grids:
         objs = [c + (g - 64) // 2 for c in objs64]  # same voxels, centred in the larger grid
-        st = flat(objs, feats, g, irreps)
-        rb_fn = jax.jit(lambda s: ss.conv_rulebook(s))
-        rb = rb_fn(st)
-        f = jax.jit(lambda F, r, k: ss.apply_rulebook(F, r, k))
-        t = bench(f, st.features, rb, K, repeats=args.sweep_repeats)
-        tr = bench(rb_fn, st, repeats=args.sweep_repeats)
-        n = int(st.num_active)
-        rows.append({"grid": g, "sites": n, "conv_median_s": t["median_s"],
-                     "rulebook_median_s": tr["median_s"]})
-        log(f"  grid {g:3d}^3, {n} sites: conv {t['median_s'] * 1e3:8.1f} ms, rulebook "
-            f"{tr['median_s'] * 1e3:7.1f} ms")
+        r = {"grid": g, **_time_point(flat(objs, feats, g, irreps), K, args.sweep_repeats)}
+        rows.append(r)
+        log(f"  grid {g:3d}^3, {r['sites']} sites: conv {r['conv_median_s'] * 1e3:8.1f} ms, rulebook "
+            f"{r['rulebook_median_s'] * 1e3:7.1f} ms")
     res["sweep_grid"] = rows
 
 

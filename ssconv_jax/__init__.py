@@ -40,6 +40,17 @@ _EXPORTS = {
     "normalize_fields": "norm",
     "avg_pool": "pool",
     "SparseTensor": "sparse",
+    "NonFiniteLossError": "train",
+    "TrainConfig": "train",
+    "TrainState": "train",
+    "TrainTask": "train",
+    "Trainer": "train",
+    "init_train_state": "train",
+    "latest_step": "train",
+    "load_run_config": "train",
+    "plot_log": "train",
+    "restore_checkpoint": "train",
+    "save_checkpoint": "train",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -1,0 +1,96 @@
+"""Per-point pose heads and the pose they vote for.
+
+Both heads map per-point features (and the point's position relative to the centroid) to, per
+object class, a translation offset and two rotation vectors. The pose is then
+
+    t = c + mean_i (x_i + o_i) * scale        (x_i = (p_i - c) / scale, c = centroid)
+    R = GramSchmidt(mean_i a_i / |a_i|, mean_i b_i / |b_i|)
+
+* ``MLPPoseHead`` (the original's): an MLP on all feature channels as plain numbers; outputs a
+  3-vector offset and a 6D rotation. Not equivariant.
+* ``EquivariantPoseHead`` (ours): e3nn linear layers with gates; the outputs are three l = 1
+  (1o) vectors, so rotating the input rotates o, a, b and hence (R, t) exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import e3nn_jax as e3nn
+import flax.linen as nn
+import jax.numpy as jnp
+
+from ssconv_jax.geometry import gram_schmidt
+
+__all__ = ["EquivariantPoseHead", "MLPPoseHead", "HEADS", "pose_from_votes"]
+
+
+def _select(x, obj_index, n_objects: int):
+    """x (B, N, n_objects * k, ...) -> (B, N, k, ...) of each sample's object."""
+    b, n = x.shape[:2]
+    x = x.reshape((b, n, n_objects, -1) + x.shape[3:])
+    return jnp.take_along_axis(x, obj_index.reshape((b, 1, 1) + (1,) * (x.ndim - 3)), axis=2)[:, :, 0]
+
+
+def pose_from_votes(vectors, rel, center, valid, scale: float):
+    """Pose (R (B, 3, 3), t (B, 3)) from per-point votes.
+
+    vectors: (B, N, 3, 3) = [offset, a, b] per point; rel: (B, N, 3) positions relative to
+    ``center`` (B, 3) in units of ``scale`` metres; valid: (B, N).
+    """
+    w = valid.astype(vectors.dtype)[..., None]
+    cnt = jnp.maximum(jnp.sum(w, axis=1), 1.0)
+    t = center + scale * jnp.sum((rel + vectors[:, :, 0]) * w, axis=1) / cnt
+
+    def unit_mean(v):
+        v = v / jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-12)
+        return jnp.sum(v * w, axis=1) / cnt
+
+    return gram_schmidt(unit_mean(vectors[:, :, 1]), unit_mean(vectors[:, :, 2])), t
+
+
+class EquivariantPoseHead(nn.Module):
+    """Equivariant per-point head: features (B, N, C) of type ``irreps_in`` plus the relative
+    position (a 1o vector) -> (B, N, 3, 3) vectors [offset, a, b] for each sample's object.
+
+    hidden: irreps of each hidden layer (before the gate adds its gate scalars).
+    """
+
+    irreps_in: object
+    n_objects: int = 1
+    hidden: Sequence[str] = ("64x0e + 32x1o + 16x2e", "64x0e + 32x1o")
+
+    @nn.compact
+    def __call__(self, features, rel, obj_index):
+        x = e3nn.concatenate([e3nn.IrrepsArray(self.irreps_in, features),
+                              e3nn.IrrepsArray("1x1o", rel)]).regroup()
+        for i, h in enumerate(self.hidden):
+            h = e3nn.Irreps(h)
+            n_gates = sum(mul for mul, ir in h if ir.l > 0)
+            x = e3nn.flax.Linear(e3nn.Irreps(f"{n_gates}x0e") + h if n_gates else h,
+                                 name=f"linear{i}")(x.regroup())
+            x = e3nn.gate(x.regroup() if n_gates else x)
+        y = e3nn.flax.Linear(f"{3 * self.n_objects}x1o", name="out")(x)
+        v = y.array.reshape(y.shape[:-1] + (3 * self.n_objects, 3))
+        return _select(v, obj_index, self.n_objects)
+
+
+class MLPPoseHead(nn.Module):
+    """The original's head: MLP on [rel, features] (all channels as numbers) -> offset and 6D."""
+
+    irreps_in: object = None
+    n_objects: int = 1
+    hidden: Sequence[int] = (256, 128)
+
+    @nn.compact
+    def __call__(self, features, rel, obj_index):
+        x = jnp.concatenate([rel, features], axis=-1)
+        for i, h in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(h, name=f"dense{i}")(x))
+        y = nn.Dense(9 * self.n_objects, name="out")(x)
+        v = _select(y, obj_index, self.n_objects).reshape(y.shape[:2] + (3, 3))
+        # a fixed 6D offset so that the initial rotation is well defined (identity-ish)
+        return v + jnp.asarray([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+HEADS = {"equivariant": EquivariantPoseHead, "mlp": MLPPoseHead}

@@ -1,0 +1,187 @@
+"""InstancePoseNet: two-stage instance-level 6D pose estimation (paper Sec. 4.1).
+
+    points + RGB --voxelise (64^3, centred on the centroid)--> SparseTensor
+      --backbone--> feature levels --Tensor-to-Point--> per-point features
+      --head 1--> (R1, t1)
+      --Feature-Steering at (R1, t1)--> refined per-point features in the R1 frame
+      --head 2--> residual (R2, t2);  R = R1 R2, t = t1 + R1 t2   (repeated n_iter times)
+
+With the equivariant head the whole map is exactly equivariant under grid rotations of the
+cloud about its centroid: rotating the input by Q gives (Q R, Q t) (see tests/test_instance).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ssconv_jax.geometry import compose_poses
+from ssconv_jax.interp import tensor_to_point
+from ssconv_jax.models.backbones import Backbone, BackboneSpec, backbone_spec
+from ssconv_jax.models.heads import HEADS, pose_from_votes
+from ssconv_jax.nn.steering import FeatureSteering
+from ssconv_jax.voxelize import point_features, voxelize
+
+__all__ = ["InstancePoseConfig", "InstancePoseNet"]
+
+
+@dataclass(frozen=True)
+class InstancePoseConfig:
+    """Static configuration of an :class:`InstancePoseNet` (saved with checkpoints).
+
+    object_ids: the object classes the network predicts (one output head slot each).
+    backbone: "plain12" | "plain24" | "plain24lite" or a BackboneSpec. head: "equivariant" | "mlp".
+    voxel_size: metres (LineMOD: 0.005); grid: cells per axis (64).
+    n_points: points per cloud N (fixed shape). input_capacity: rows of the voxelised cloud
+        (None: N, never overflows).
+    level_capacities: row capacity of each backbone level (None: N, never overflows).
+    steer_capacities / dilate_capacities: rows of each re-voxelised level and of its dilating
+        conv's output in Feature-Steering (None: N and min(3 N, grid volume)).
+    two_stage: add the Feature-Steering refinement stage. n_iter: refinement passes at test time.
+    steer_levels: levels refined by Feature-Steering's SS-Convs (None: all, as in the paper);
+        the others pass on their steered features unchanged.
+    """
+
+    object_ids: tuple[int, ...] = (1,)
+    backbone: str | BackboneSpec = "plain12"
+    head: str = "equivariant"
+    voxel_size: float = 0.005
+    grid: int = 64
+    n_points: int = 1024
+    input_capacity: int | None = None
+    level_capacities: tuple[int, ...] | None = None
+    steer_capacities: tuple[int, ...] | None = None
+    dilate_capacities: tuple[int, ...] | None = None
+    two_stage: bool = True
+    steer_levels: tuple[int, ...] | None = None
+    n_iter: int = 1
+    dropout: float = 0.015
+    head_hidden: tuple = field(default=None)
+    # "table": measured 1.9x faster than gather_scatter (fwd + bwd) for Plain12 at these row counts
+    dataflow: str = "table"
+
+    def __post_init__(self):
+        if self.head not in HEADS:
+            raise ValueError(f"head: unknown {self.head!r}; choose one of {sorted(HEADS)}")
+        if isinstance(self.backbone, dict):  # from JSON / YAML
+            st = tuple(tuple(tuple(m) for m in stage) for stage in self.backbone["stages"])
+            object.__setattr__(self, "backbone", BackboneSpec(
+                self.backbone["name"], st, bool(self.backbone.get("pool_last", False))))
+        backbone_spec(self.backbone)  # validates the name
+        if not self.object_ids:
+            raise ValueError("object_ids: need at least one object id")
+        n_levels = len(backbone_spec(self.backbone).stages)
+        if self.steer_levels is not None:
+            object.__setattr__(self, "steer_levels", tuple(int(x) for x in self.steer_levels))
+            if any(not 0 <= k < n_levels for k in self.steer_levels):
+                raise ValueError(f"steer_levels: level indices in [0, {n_levels}), got "
+                                 f"{self.steer_levels}")
+        for name in ("level_capacities", "steer_capacities", "dilate_capacities"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, tuple(int(x) for x in v))
+                if len(v) != n_levels:
+                    raise ValueError(f"{name}: one value per backbone level, got {v}")
+        object.__setattr__(self, "object_ids", tuple(int(o) for o in self.object_ids))
+
+    # derived, static --------------------------------------------------------------
+    @property
+    def spec(self):
+        return backbone_spec(self.backbone)
+
+    @property
+    def level_voxel_sizes(self) -> tuple[float, ...]:
+        return tuple(self.voxel_size * s for s in self.spec.level_strides())
+
+    @property
+    def level_shapes(self) -> tuple[tuple[int, int, int], ...]:
+        return tuple((-(-self.grid // s),) * 3 for s in self.spec.level_strides())
+
+    @property
+    def scale(self) -> float:
+        """Length unit of positions and offsets inside the heads: half the grid, metres."""
+        return 0.5 * self.grid * self.voxel_size
+
+    def capacities(self):
+        n = self.n_points
+        vol = [s[0] ** 3 for s in self.level_shapes]
+        lv = self.level_capacities or tuple(min(n, v) for v in vol)
+        st = self.steer_capacities or tuple(min(n, v) for v in vol)
+        dl = self.dilate_capacities or tuple(min(3 * c, v) for c, v in zip(st, vol))
+        return lv, st, dl
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InstancePoseConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"InstancePoseConfig: unknown keys {sorted(unknown)}")
+        d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        if isinstance(d.get("head_hidden"), tuple):
+            d["head_hidden"] = tuple(tuple(h) if isinstance(h, list) else h for h in d["head_hidden"])
+        return cls(**d)
+
+
+class InstancePoseNet(nn.Module):
+    """Call ``(points (B, N, 3), rgb (B, N, 3), valid (B, N), obj_index (B,), train, n_iter)``.
+
+    ``obj_index`` indexes ``config.object_ids``. Returns a dict: R1 (B, 3, 3), t1 (B, 3)
+    (stage 1), R, t (final; = stage 1 without a second stage), overflow (B,) bool (some
+    capacity was too small: results are not trustworthy), n_dropped (B,) points outside the grid.
+    """
+
+    config: InstancePoseConfig
+
+    @nn.compact
+    def __call__(self, points, rgb, valid, obj_index, train: bool = True, n_iter: int | None = None):
+        cfg = self.config
+        spec = cfg.spec
+        lv_caps, st_caps, dl_caps = cfg.capacities()
+        head_cls = HEADS[cfg.head]
+        head_kw = {} if cfg.head_hidden is None else {"hidden": tuple(cfg.head_hidden)}
+        n_obj = len(cfg.object_ids)
+        valid = jnp.asarray(valid, bool)
+
+        feats = point_features(rgb, valid)
+        vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, cfg.voxel_size, (cfg.grid,) * 3,
+                                               capacity=cfg.input_capacity))(points, feats, valid)
+        levels = Backbone(spec, lv_caps, dropout=cfg.dropout, dataflow=cfg.dataflow,
+                          name="backbone")(vg.st, train=train)
+        level_feats = [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point([st], p, o, [vs], v))(
+            st, points, vg.origin, valid) for st, vs in zip(levels, cfg.level_voxel_sizes)]
+        irreps = [str(x.irreps) for x in levels]
+        cat_irreps = "+".join(irreps)
+        center = _centroid(points, valid)
+        rel = (points - center[:, None]) / cfg.scale
+        votes = head_cls(cat_irreps, n_obj, name="head1", **head_kw)(
+            jnp.concatenate(level_feats, -1), rel, obj_index)
+        R1, t1 = pose_from_votes(votes, rel, center, valid, cfg.scale)
+        overflow = vg.st.overflow | jnp.any(jnp.stack([x.overflow for x in levels]), axis=0)
+        dropped = vg.n_dropped
+        R, t = R1, t1
+        if cfg.two_stage:
+            refine = None if cfg.steer_levels is None else [
+                k in cfg.steer_levels for k in range(len(levels))]
+            steering = FeatureSteering(irreps, cfg.level_voxel_sizes, cfg.level_shapes, st_caps,
+                                       dl_caps, refine, cfg.dropout, cfg.dataflow, name="steering")
+            head2 = head_cls(cat_irreps, n_obj, name="head2", **head_kw)
+            for _ in range(cfg.n_iter if n_iter is None else int(n_iter)):
+                q, f2, ovf, drp = steering(level_feats, points, valid, R, t, train=train)
+                cq = _centroid(q, valid)
+                rel2 = (q - cq[:, None]) / cfg.scale
+                R2, t2 = pose_from_votes(head2(f2, rel2, obj_index), rel2, cq, valid, cfg.scale)
+                R, t = compose_poses(jax.lax.stop_gradient(R), jax.lax.stop_gradient(t), R2, t2)
+                overflow, dropped = overflow | ovf, dropped + drp
+        return {"R1": R1, "t1": t1, "R": R, "t": t, "overflow": overflow, "n_dropped": dropped}
+
+
+def _centroid(points, valid):
+    w = valid.astype(points.dtype)[..., None]
+    return jnp.sum(points * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)

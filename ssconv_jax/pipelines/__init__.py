@@ -1,0 +1,1 @@
+"""End-to-end pipelines (data -> training -> evaluation -> prediction) behind the CLI commands."""

@@ -1,0 +1,63 @@
+"""InstancePoseNet: shapes, equivariance of the whole two-stage network, MLP-head deviation."""
+
+import numpy as np
+import pytest
+
+from ssconv_jax.equivariance import grid_rotations
+from ssconv_jax.models.instance import InstancePoseConfig
+from tests.pose_helpers import batch_of, surface_cloud, tiny_config, tiny_net
+
+ROTS = grid_rotations()
+
+
+def _pose_equivariance(head, rotations):
+    net, variables, apply = tiny_net(head)
+    pts, rgb, valid, oi = batch_of([surface_cloud(2), surface_cloud(3)], [0, 1])
+    base = apply(variables, pts, rgb, valid, oi)
+    errs = []
+    for Q in rotations:
+        Q = np.asarray(Q, np.float32)
+        out = apply(variables, pts @ Q.T, rgb, valid, oi)
+        eR = np.abs(np.asarray(out["R"]) - Q @ np.asarray(base["R"])).max()
+        et = np.abs(np.asarray(out["t"]) - np.asarray(base["t"]) @ Q.T).max()
+        eR1 = np.abs(np.asarray(out["R1"]) - Q @ np.asarray(base["R1"])).max()
+        errs.append(max(eR, et, eR1))
+    return np.asarray(errs), base
+
+
+def test_outputs_are_poses():
+    _, variables, apply = tiny_net("equivariant")
+    out = apply(variables, *batch_of([surface_cloud(0), surface_cloud(1)], [0, 1]))
+    R = np.asarray(out["R"])
+    assert R.shape == (2, 3, 3) and out["t"].shape == (2, 3)
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    assert not np.asarray(out["overflow"]).any() and int(np.asarray(out["n_dropped"]).sum()) == 0
+
+
+def test_equivariant_head_whole_network_is_exactly_equivariant():
+    errs, base = _pose_equivariance("equivariant", ROTS)
+    assert errs.max() < 2e-5, errs
+    # the stage-2 residual is not the identity, so stage 2 is exercised by the check
+    assert np.abs(np.asarray(base["R"]) - np.asarray(base["R1"])).max() > 1e-4
+
+
+def test_mlp_head_is_not_equivariant():
+    errs, _ = _pose_equivariance("mlp", ROTS[1:])
+    assert errs.max() > 1e-2, errs  # the original's heads: a large, reported deviation
+
+
+def test_config_round_trip_and_errors():
+    cfg = tiny_config(steer_levels=(0,))
+    again = InstancePoseConfig.from_dict(cfg.to_dict())
+    assert again == cfg
+    with pytest.raises(ValueError, match="head"):
+        tiny_config(head="transformer")
+    with pytest.raises(ValueError, match="backbone"):
+        InstancePoseConfig(backbone="resnet")
+    with pytest.raises(ValueError, match="steer_levels"):
+        tiny_config(steer_levels=(5,))
+    with pytest.raises(ValueError, match="level_capacities"):
+        tiny_config(level_capacities=(8, 8))
+    with pytest.raises(ValueError, match="unknown keys"):
+        InstancePoseConfig.from_dict({"voxelsize": 1})

@@ -1,0 +1,55 @@
+"""Shared tiny pose-network fixtures (small grids so that the networks compile quickly)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ssconv_jax.models.backbones import BackboneSpec
+from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+
+TINY_SPEC = BackboneSpec("tiny", (((1, 1, 1, 1),), ((1, 1, 1, 1),), ((2, 2, 2, 2),)))
+N_POINTS = 96
+
+
+def tiny_config(**kw) -> InstancePoseConfig:
+    base = dict(object_ids=(3, 7), backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=N_POINTS,
+                head_hidden=("8x0e + 4x1o",), dropout=0.0)
+    base.update(kw)
+    return InstancePoseConfig(**base)
+
+
+def surface_cloud(seed: int, n: int = N_POINTS, center=(0.05, -0.02, 0.7)):
+    """An asymmetric object surface (ellipsoid with a bump), points (n, 3), rgb (n, 3)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * np.array([0.09, 0.06, 0.04]) + 0.03 * np.exp(-8 * np.sum((d - [1, 0, 0]) ** 2, 1))[:, None] * d
+    rgb = 0.5 + 0.4 * d[:, [1, 2, 0]]
+    return (p + np.asarray(center)).astype(np.float32), rgb.astype(np.float32)
+
+
+def batch_of(clouds, obj_index):
+    pts = np.stack([c[0] for c in clouds])
+    rgb = np.stack([c[1] for c in clouds])
+    return pts, rgb, np.ones(pts.shape[:2], bool), np.asarray(obj_index, np.int32)
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_net(head: str = "equivariant", two_stage: bool = True):
+    """(net, variables, jitted eval apply) shared by the tests of one worker."""
+    hidden = (16,) if head == "mlp" else ("8x0e + 4x1o",)
+    cfg = tiny_config(head=head, two_stage=two_stage, head_hidden=hidden)
+    net = InstancePoseNet(cfg)
+    args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
+    variables = jax.jit(lambda k: net.init({"params": k, "dropout": k}, *args, train=False))(
+        jax.random.PRNGKey(0))
+    apply = jax.jit(lambda v, p, r, m, o: net.apply(v, p, r, m, o, train=False))
+    return net, variables, apply
+
+
+def rotate_about_origin(points, R):
+    return jnp.einsum("ij,bnj->bni", R, points)

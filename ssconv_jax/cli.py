@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         add_synth_parser(sub)
+    from ssconv_jax.pipelines.cli import add_instance_parsers
+
+    add_instance_parsers(sub)
     return parser
 
 

@@ -62,7 +62,7 @@ def tensor_to_point(levels: Sequence[SparseTensor], points, origin, voxel_sizes:
     if len(levels) != len(voxel_sizes):
         raise ValueError(f"voxel_sizes: {len(voxel_sizes)} sizes for {len(levels)} levels")
     out = []
-    for st, vs in zip(levels, voxel_sizes):
+    for st, vs in zip(levels, voxel_sizes, strict=True):
         f, _ = trilinear_interpolate(st, (points - origin) / vs, valid)
         out.append(f)
     return jnp.concatenate(out, axis=-1)

@@ -51,7 +51,7 @@ def _stages(plan: Sequence[tuple[int, tuple[int, ...]]], pools_after: Sequence[i
     """Expand [(count, muls), ...] into blocks and cut them into stages after ``pools_after``."""
     blocks = [tuple(m) for count, m in plan for _ in range(count)]
     cuts = [0, *pools_after, len(blocks)]
-    return tuple(tuple(blocks[a:b]) for a, b in zip(cuts[:-1], cuts[1:]))
+    return tuple(tuple(blocks[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=False))
 
 
 def _m(k):
@@ -96,10 +96,11 @@ class Backbone(nn.Module):
     dropout: float = 0.015
     parity: bool = False
     dataflow: str = DEFAULT_DATAFLOW
+    momentum: float = 0.99
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
         return SSConvNet(self.spec.stage_irreps(), dropout=self.dropout, parity=self.parity,
                          pool_last=self.spec.pool_last, level_capacities=self.level_capacities,
                          pair_capacity=self.pair_capacity, dataflow=self.dataflow,
-                         name="net")(st, train=train)
+                         momentum=self.momentum, name="net")(st, train=train)

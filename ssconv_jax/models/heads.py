@@ -49,11 +49,20 @@ def pose_from_votes(vectors, rel, center, valid, scale: float):
     return gram_schmidt(unit_mean(vectors[:, :, 1]), unit_mean(vectors[:, :, 2])), t
 
 
+def _gated_linear(x, irreps, name):
+    """e3nn Linear to ``irreps`` plus one gate scalar per l > 0 field, then the gate."""
+    irreps = e3nn.Irreps(irreps)
+    n_gates = sum(mul for mul, ir in irreps if ir.l > 0)
+    y = e3nn.flax.Linear(e3nn.Irreps(f"{n_gates}x0e") + irreps if n_gates else irreps, name=name)(x)
+    return e3nn.gate(y.regroup())
+
+
 class EquivariantPoseHead(nn.Module):
     """Equivariant per-point head: features (B, N, C) of type ``irreps_in`` plus the relative
     position (a 1o vector) -> (B, N, 3, 3) vectors [offset, a, b] for each sample's object.
 
-    hidden: irreps of each hidden layer (before the gate adds its gate scalars).
+    hidden: irreps of each hidden layer (before the gate adds its gate scalars). Every output
+    is an l = 1 vector, so the pose rotates with the input exactly.
     """
 
     irreps_in: object
@@ -61,15 +70,11 @@ class EquivariantPoseHead(nn.Module):
     hidden: Sequence[str] = ("64x0e + 32x1o + 16x2e", "64x0e + 32x1o")
 
     @nn.compact
-    def __call__(self, features, rel, obj_index):
+    def __call__(self, features, rel, obj_index, valid=None):
         x = e3nn.concatenate([e3nn.IrrepsArray(self.irreps_in, features),
                               e3nn.IrrepsArray("1x1o", rel)]).regroup()
-        for i, h in enumerate(self.hidden):
-            h = e3nn.Irreps(h)
-            n_gates = sum(mul for mul, ir in h if ir.l > 0)
-            x = e3nn.flax.Linear(e3nn.Irreps(f"{n_gates}x0e") + h if n_gates else h,
-                                 name=f"linear{i}")(x.regroup())
-            x = e3nn.gate(x.regroup() if n_gates else x)
+        for i, irreps in enumerate(self.hidden):
+            x = _gated_linear(x, irreps, f"linear{i}")
         y = e3nn.flax.Linear(f"{3 * self.n_objects}x1o", name="out")(x)
         v = y.array.reshape(y.shape[:-1] + (3 * self.n_objects, 3))
         return _select(v, obj_index, self.n_objects)
@@ -83,7 +88,7 @@ class MLPPoseHead(nn.Module):
     hidden: Sequence[int] = (256, 128)
 
     @nn.compact
-    def __call__(self, features, rel, obj_index):
+    def __call__(self, features, rel, obj_index, valid=None):
         x = jnp.concatenate([rel, features], axis=-1)
         for i, h in enumerate(self.hidden):
             x = nn.relu(nn.Dense(h, name=f"dense{i}")(x))

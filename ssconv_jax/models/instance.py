@@ -42,6 +42,9 @@ class InstancePoseConfig:
     steer_capacities / dilate_capacities: rows of each re-voxelised level and of its dilating
         conv's output in Feature-Steering (None: N and min(3 N, grid volume)).
     two_stage: add the Feature-Steering refinement stage. n_iter: refinement passes at test time.
+    bn_momentum: batch-norm running-statistics momentum (flax convention: 0.99 = the original's
+        PyTorch 0.01, right for long runs; short runs need ~0.9, or the eval-mode statistics
+        still carry their initial values).
     steer_levels: levels refined by Feature-Steering's SS-Convs (None: all, as in the paper);
         the others pass on their steered features unchanged.
     """
@@ -60,6 +63,7 @@ class InstancePoseConfig:
     steer_levels: tuple[int, ...] | None = None
     n_iter: int = 1
     dropout: float = 0.015
+    bn_momentum: float = 0.99
     head_hidden: tuple = field(default=None)
     # "table": measured 1.9x faster than gather_scatter (fwd + bwd) for Plain12 at these row counts
     dataflow: str = "table"
@@ -111,7 +115,7 @@ class InstancePoseConfig:
         vol = [s[0] ** 3 for s in self.level_shapes]
         lv = self.level_capacities or tuple(min(n, v) for v in vol)
         st = self.steer_capacities or tuple(min(n, v) for v in vol)
-        dl = self.dilate_capacities or tuple(min(3 * c, v) for c, v in zip(st, vol))
+        dl = self.dilate_capacities or tuple(min(3 * c, v) for c, v in zip(st, vol, strict=True))
         return lv, st, dl
 
     def to_dict(self) -> dict:
@@ -134,7 +138,9 @@ class InstancePoseNet(nn.Module):
 
     ``obj_index`` indexes ``config.object_ids``. Returns a dict: R1 (B, 3, 3), t1 (B, 3)
     (stage 1), R, t (final; = stage 1 without a second stage), overflow (B,) bool (some
-    capacity was too small: results are not trustworthy), n_dropped (B,) points outside the grid.
+    capacity was too small: results are not trustworthy), n_dropped (B,) points outside the grid,
+    votes1 (B, N, 3, 3) stage-1 per-point votes [offset, a, b] and rel1 (B, N, 3) the points
+    relative to the centroid (in units of ``config.scale``; see heads.pose_from_votes).
     """
 
     config: InstancePoseConfig
@@ -153,15 +159,15 @@ class InstancePoseNet(nn.Module):
         vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, cfg.voxel_size, (cfg.grid,) * 3,
                                                capacity=cfg.input_capacity))(points, feats, valid)
         levels = Backbone(spec, lv_caps, dropout=cfg.dropout, dataflow=cfg.dataflow,
-                          name="backbone")(vg.st, train=train)
+                          momentum=cfg.bn_momentum, name="backbone")(vg.st, train=train)
         level_feats = [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point([st], p, o, [vs], v))(
-            st, points, vg.origin, valid) for st, vs in zip(levels, cfg.level_voxel_sizes)]
+            st, points, vg.origin, valid) for st, vs in zip(levels, cfg.level_voxel_sizes, strict=True)]
         irreps = [str(x.irreps) for x in levels]
         cat_irreps = "+".join(irreps)
         center = _centroid(points, valid)
         rel = (points - center[:, None]) / cfg.scale
         votes = head_cls(cat_irreps, n_obj, name="head1", **head_kw)(
-            jnp.concatenate(level_feats, -1), rel, obj_index)
+            jnp.concatenate(level_feats, -1), rel, obj_index, valid)
         R1, t1 = pose_from_votes(votes, rel, center, valid, cfg.scale)
         overflow = vg.st.overflow | jnp.any(jnp.stack([x.overflow for x in levels]), axis=0)
         dropped = vg.n_dropped
@@ -170,16 +176,19 @@ class InstancePoseNet(nn.Module):
             refine = None if cfg.steer_levels is None else [
                 k in cfg.steer_levels for k in range(len(levels))]
             steering = FeatureSteering(irreps, cfg.level_voxel_sizes, cfg.level_shapes, st_caps,
-                                       dl_caps, refine, cfg.dropout, cfg.dataflow, name="steering")
+                                       dl_caps, refine, cfg.dropout, cfg.dataflow, cfg.bn_momentum,
+                                       name="steering")
             head2 = head_cls(cat_irreps, n_obj, name="head2", **head_kw)
             for _ in range(cfg.n_iter if n_iter is None else int(n_iter)):
                 q, f2, ovf, drp = steering(level_feats, points, valid, R, t, train=train)
                 cq = _centroid(q, valid)
                 rel2 = (q - cq[:, None]) / cfg.scale
-                R2, t2 = pose_from_votes(head2(f2, rel2, obj_index), rel2, cq, valid, cfg.scale)
+                R2, t2 = pose_from_votes(head2(f2, rel2, obj_index, valid), rel2, cq, valid,
+                                         cfg.scale)
                 R, t = compose_poses(jax.lax.stop_gradient(R), jax.lax.stop_gradient(t), R2, t2)
                 overflow, dropped = overflow | ovf, dropped + drp
-        return {"R1": R1, "t1": t1, "R": R, "t": t, "overflow": overflow, "n_dropped": dropped}
+        return {"R1": R1, "t1": t1, "R": R, "t": t, "overflow": overflow, "n_dropped": dropped,
+                "votes1": votes, "rel1": rel}
 
 
 def _centroid(points, valid):

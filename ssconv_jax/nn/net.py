@@ -20,7 +20,8 @@ class SSConvNet(nn.Module):
     every block is a submanifold SS-Conv on one shared rulebook (built once per level); after
     every stage but the last (or all, with ``pool_last``) an average pool halves the grid.
     ``level_capacities`` optionally sets the row capacity of each pooled level (default: the
-    previous level's capacity, which cannot overflow).
+    previous level's capacity, which cannot overflow). ``momentum``: batch-norm running
+    statistics (flax convention; the original's PyTorch 0.01 is 0.99 here).
 
     Returns the list of per-stage outputs (after their pool): the feature levels.
     """
@@ -33,6 +34,7 @@ class SSConvNet(nn.Module):
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
     dataflow: str = DEFAULT_DATAFLOW
+    momentum: float = 0.99
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
@@ -45,7 +47,7 @@ class SSConvNet(nn.Module):
             for b, irreps in enumerate(stage):
                 x = SSConvBlock(irreps, self.kernel_size, dropout=self.dropout,
                                 parity=self.parity, dataflow=self.dataflow,
-                                name=f"stage{s}_block{b}")(x, rb, train=train)
+                                momentum=self.momentum, name=f"stage{s}_block{b}")(x, rb, train=train)
             if s < n - 1 or self.pool_last:
                 cap = None if self.level_capacities is None else self.level_capacities[s]
                 x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)

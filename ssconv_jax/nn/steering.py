@@ -9,6 +9,7 @@ t -> Q t), q and the steered features are unchanged, so whatever follows is inva
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
@@ -59,6 +60,7 @@ class FeatureSteering(nn.Module):
     refine: Sequence[bool] | None = None
     dropout: float = 0.015
     dataflow: str = DEFAULT_DATAFLOW
+    momentum: float = 0.99
 
     @nn.compact
     def __call__(self, features, points, valid, R, t, train: bool = True):
@@ -71,14 +73,15 @@ class FeatureSteering(nn.Module):
             if self.refine is not None and not self.refine[k]:
                 outs.append(jnp.where(valid[..., None], f, 0))
                 continue
-            vg = jax.vmap(lambda p, x, v: voxelize(
-                p, x, v, self.voxel_sizes[k], self.grid_shapes[k], capacity=self.capacities[k],
-                irreps=irreps))(q, f, valid)
+            vox = functools.partial(voxelize, voxel_size=self.voxel_sizes[k],
+                                    spatial_shape=self.grid_shapes[k],
+                                    capacity=self.capacities[k], irreps=irreps)
+            vg = jax.vmap(vox)(q, f, valid)
             x = SSConvBlock(irreps, mode="dilating", out_capacity=self.dilate_capacities[k],
-                            dropout=self.dropout, dataflow=self.dataflow,
+                            dropout=self.dropout, dataflow=self.dataflow, momentum=self.momentum,
                             name=f"level{k}_dilate")(vg.st, train=train)
             x = SSConvBlock(irreps, dropout=self.dropout, dataflow=self.dataflow,
-                            name=f"level{k}_subm")(x, train=train)
+                            momentum=self.momentum, name=f"level{k}_subm")(x, train=train)
             g = (q - vg.origin[:, None, :]) / self.voxel_sizes[k]
             fk, _ = jax.vmap(trilinear_interpolate)(x, g, valid)
             outs.append(fk)

@@ -63,7 +63,7 @@ def measure_capacities(samples, n_points: int, voxel_size: float, grid: int, str
             lv_max = np.maximum(lv_max, lv)
             dl_max = np.maximum(dl_max, dl)
     vol = [(-(-grid // s)) ** 3 for s in strides]
-    levels = tuple(min(round_up(m * margin), v, n_points) for m, v in zip(lv_max, vol))
-    dilate = tuple(min(round_up(m * margin), v) for m, v in zip(dl_max, vol))
+    levels = tuple(min(round_up(m * margin), v, n_points) for m, v in zip(lv_max, vol, strict=True))
+    dilate = tuple(min(round_up(m * margin), v) for m, v in zip(dl_max, vol, strict=True))
     return {"input": min(round_up(base_max * margin), n_points), "levels": levels,
             "steer": levels, "dilate": dilate}

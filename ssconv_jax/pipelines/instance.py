@@ -17,8 +17,8 @@ import numpy as np
 
 from ssconv_jax._checks import CapacityOverflowError
 from ssconv_jax.data.batching import collate, make_example
-from ssconv_jax.geometry import random_jitter_rotation
-from ssconv_jax.losses import point_matching_loss
+from ssconv_jax.geometry import geodesic_distance, random_jitter_rotation
+from ssconv_jax.losses import masked_mean, point_matching_loss
 from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
 from ssconv_jax.train import TrainTask
 
@@ -88,12 +88,30 @@ def augment(batch: dict, key, rot_deg: float = 5.0, trans_m: float = 0.02, so3: 
     return dict(batch, points=pts, R=Q @ batch["R"], t=t)
 
 
-def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0.02,
-                  so3: bool = False, evaluate=None, best_metric: str | None = None) -> TrainTask:
-    """Training task: ADD(-S) point matching of stage 1 plus that of the final pose.
+def vote_loss(votes, rel, batch, scale: float):
+    """Per-point auxiliary loss on stage-1 votes (B, N, 3, 3) = [offset, a, b]: the offset should
+    reach the object centre, (t - p) / scale, and for objects without a continuous symmetry the
+    unit vectors a, b should be the model's x and y axes in the camera, R[:, 0] and R[:, 1].
+    Dense supervision converges much faster than the averaged pose alone."""
+    target_o = (batch["t"][:, None, :] - batch["points"]) / scale
+    lo = jnp.sum((votes[:, :, 0] - target_o) ** 2, -1)
+    unit = votes[:, :, 1:] / jnp.sqrt(jnp.sum(votes[:, :, 1:] ** 2, -1, keepdims=True) + 1e-12)
+    axes = jnp.swapaxes(batch["R"][:, :, :2], 1, 2)  # (B, 2, 3): columns 0, 1
+    lr = jnp.sum((unit - axes[:, None]) ** 2, axis=(-1, -2))
+    lr = jnp.where(batch["symmetric"][:, None], 0.0, lr)
+    per_sample = jnp.mean(lo + lr, axis=1)
+    return masked_mean(per_sample, batch["valid"])
 
-    Metrics: ``add1``, ``add2`` (metres), ``overflow`` (fraction of samples whose clouds did not
-    fit some capacity) and ``dropped`` (mean points outside the grid).
+
+def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0.02,
+                  so3: bool = False, vote_weight: float = 0.0, evaluate=None,
+                  best_metric: str | None = None) -> TrainTask:
+    """Training task: ADD(-S) point matching of stage 1 plus that of the final pose (the
+    paper's loss), optionally plus ``vote_weight`` times :func:`vote_loss` on stage 1.
+
+    Metrics: ``add1``, ``add2`` (metres), ``votes1``, ``rot_deg`` / ``trans_mm`` (final pose
+    errors), ``overflow`` (fraction of samples whose clouds did not fit some capacity) and
+    ``dropped`` (mean points outside the grid).
     """
     two = net.config.two_stage
 
@@ -110,9 +128,14 @@ def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0
         args = (b["R"], b["t"], b["model_points"], b["symmetric"], b["valid"])
         l1, _ = point_matching_loss(out["R1"], out["t1"], *args)
         total, metrics = l1, {"add1": l1}
+        if vote_weight > 0:
+            lv = vote_loss(out["votes1"], out["rel1"], b, net.config.scale)
+            total, metrics["votes1"] = total + vote_weight * lv, lv
         if two:
             l2, _ = point_matching_loss(out["R"], out["t"], *args)
-            total, metrics = l1 + l2, {"add1": l1, "add2": l2}
+            total, metrics["add2"] = total + l2, l2
+        metrics["rot_deg"] = masked_mean(jnp.rad2deg(geodesic_distance(out["R"], b["R"])), b["valid"])
+        metrics["trans_mm"] = masked_mean(1000 * jnp.linalg.norm(out["t"] - b["t"], axis=-1), b["valid"])
         metrics["overflow"] = jnp.mean(out["overflow"].astype(jnp.float32))
         metrics["dropped"] = jnp.mean(out["n_dropped"].astype(jnp.float32))
         return total, (upd["batch_stats"], metrics)

@@ -1,0 +1,389 @@
+"""Run-level API of instance-level pose: configs, training, loading, evaluation, prediction.
+
+Each ``ssconv-jax`` command is one function here:
+
+=====================  =======================================================================
+``train_instance``     BOP dataset -> trained run folder (checkpoints, log, plot, config)
+``evaluate_instance``  run folder + any BOP dataset -> per-object ADD(-S) table, JSON, BOP CSV
+``predict_instance``   run folder + one cloud -> pose
+``run_demo``           synthetic data (generated if absent) -> train -> evaluate
+=====================  =======================================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssconv_jax.models.instance import InstancePoseConfig
+from ssconv_jax.train import TrainConfig
+
+__all__ = ["InstanceRunConfig", "PRESETS", "evaluate_instance", "load_instance_model",
+           "predict_instance", "run_demo", "train_instance"]
+
+RESULTS_FILE = "results.json"
+
+
+@dataclass
+class InstanceRunConfig:
+    """Everything a training run needs (saved as ``config.json`` in the run folder).
+
+    Attributes:
+        dataset: BOP dataset root. train_split / test_split: split folder names.
+        objects: object ids to train on (None: every annotated object of the train split).
+        mask: "visib" or "full" (which BOP mask segments the cloud).
+        model: the network (object_ids are filled from ``objects``; capacities left None
+            are measured on the training clouds with ``capacity_margin``).
+        train: optimiser and loop settings (``decay_steps`` 0 = one epoch).
+        n_model_points: model points of the ADD(-S) loss.
+        augment_rot_deg, augment_trans_m: jitter of the observed cloud (paper: 5 deg, 2 cm);
+            augment_so3: rotate uniformly instead (for the MLP head, which must learn every
+            orientation; the equivariant head does not need it).
+        vote_weight: weight of the per-point auxiliary vote loss (0 = the paper's loss only).
+        val_fraction: held out of the train split to select the best checkpoint.
+        eval_samples: validation samples scored at each evaluation (at most).
+    """
+
+    dataset: str | None = None
+    train_split: str = "train"
+    test_split: str = "test"
+    objects: tuple[int, ...] | None = None
+    mask: str = "visib"
+    model: InstancePoseConfig = field(default_factory=InstancePoseConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(out_dir=None))
+    n_model_points: int = 256
+    augment_rot_deg: float = 5.0
+    augment_trans_m: float = 0.02
+    augment_so3: bool = False
+    vote_weight: float = 1.0
+    capacity_margin: float = 1.25
+    val_fraction: float = 0.1
+    eval_samples: int = 128
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["model"] = self.model.to_dict()
+        d["train"] = self.train.to_dict()
+        d["objects"] = None if self.objects is None else list(self.objects)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InstanceRunConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"InstanceRunConfig: unknown keys {unknown}; known: {sorted(names)}")
+        d = dict(d)
+        if isinstance(d.get("model"), dict):
+            d["model"] = InstancePoseConfig.from_dict(d["model"])
+        if isinstance(d.get("train"), dict):
+            d["train"] = TrainConfig.from_dict(d["train"])
+        if d.get("objects") is not None:
+            d["objects"] = tuple(int(o) for o in d["objects"])
+        return cls(**d)
+
+    @classmethod
+    def load(cls, path) -> "InstanceRunConfig":
+        """From a YAML or JSON file."""
+        import yaml
+
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of config keys")
+        return cls.from_dict(data)
+
+
+def apply_overrides(config: InstanceRunConfig, overrides) -> InstanceRunConfig:
+    """``["train.steps=100", "model.head=mlp", ...]`` applied to a config (values parsed as YAML)."""
+    import yaml
+
+    d = config.to_dict()
+    for item in overrides or ():
+        if "=" not in item:
+            raise ValueError(f"--set: expected key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        node, parts = d, key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"--set: unknown section {p!r} in {key!r}")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ValueError(f"--set: unknown key {key!r}")
+        node[parts[-1]] = yaml.safe_load(value)
+    return InstanceRunConfig.from_dict(d)
+
+
+# ----------------------------------------------------------------------------- presets
+#: Demo presets. "cpu": 4 objects, 512-point clouds, ~10 minutes of training on 2 cores.
+#: "gpu": all 12 objects, the paper's clouds (1024 points), longer schedule, all levels steered.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": dict(
+        synth=dict(objects=(1, 2, 4, 8), n_train=200, n_test=40, workers=2),
+        run=dict(
+            model=dict(n_points=512, steer_levels=(0, 1), head="equivariant"),
+            train=dict(steps=900, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
+                       checkpoint_every=300, eval_every=300),
+            eval_samples=96,
+        ),
+    ),
+    "gpu": dict(
+        synth=dict(objects=None, n_train=1000, n_test=100, workers=8),
+        run=dict(
+            model=dict(n_points=1024, head="equivariant"),
+            train=dict(steps=30000, batch_size=32, lr=0.01, decay_steps=3000, log_every=100,
+                       checkpoint_every=2000, eval_every=2000),
+            eval_samples=512,
+        ),
+    ),
+}
+
+
+# ----------------------------------------------------------------------------- data
+def load_split(root, split: str, objects=None, mask: str = "visib", progress: bool = True):
+    """All samples of one BOP split (objects filtered), read into memory with a progress bar."""
+    from tqdm import tqdm
+
+    from ssconv_jax.data.bop import BopDataset
+    from ssconv_jax.data.sample import EmptySampleError
+
+    ds = BopDataset(root, split, obj_ids=objects, mask=mask)
+    out, empty = [], 0
+    for i in tqdm(range(len(ds)), desc=f"reading {split}", disable=not progress, leave=False):
+        try:
+            out.append(ds[i])
+        except EmptySampleError:
+            empty += 1
+    if not out:
+        raise ValueError(f"dataset: split {split!r} of {root} has no usable samples")
+    if empty and progress:
+        print(f"{split}: skipped {empty} annotations whose masks hold no valid depth")
+    return out
+
+
+def _split_val(samples, fraction: float, seed: int):
+    if fraction <= 0 or len(samples) < 10:
+        return samples, []
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    order = rng.permutation(len(samples))
+    n_val = max(1, int(round(fraction * len(samples))))
+    val = [samples[i] for i in sorted(order[:n_val])]
+    train = [samples[i] for i in sorted(order[n_val:])]
+    return train, val
+
+
+# ----------------------------------------------------------------------------- training
+def train_instance(config: InstanceRunConfig, out_dir, resume: bool = True, progress: bool = True,
+                   stop_after: int | None = None, samples=None) -> dict:
+    """Train an InstancePoseNet; returns the trainer's summary plus the resolved config.
+
+    ``samples`` (optional) is a list of ObjectSample to train on instead of reading
+    ``config.dataset``. The run folder gets checkpoints/, best/, log.jsonl, training.png and
+    config.json (``meta["run"]`` is the resolved InstanceRunConfig: measured capacities and
+    object ids included, so ``load_instance_model`` rebuilds the identical network).
+    """
+    from ssconv_jax.models.instance import InstancePoseNet
+    from ssconv_jax.pipelines.instance import (
+        InstanceBatches,
+        check_overflow,
+        default_capacities,
+        instance_task,
+        make_predictor,
+    )
+    from ssconv_jax.train import load_run_config
+    from ssconv_jax.train import train as run_training
+
+    out_dir = Path(out_dir)
+    if resume and (out_dir / "config.json").exists():
+        # a resumed run rebuilds exactly the network it started with
+        _, meta = load_run_config(out_dir)
+        config = InstanceRunConfig.from_dict(meta["run"])
+    if samples is None:
+        if config.dataset is None:
+            raise ValueError("config.dataset: no dataset root given (and no samples passed)")
+        samples = load_split(config.dataset, config.train_split, config.objects, config.mask, progress)
+    objects = config.objects or tuple(sorted({s.obj_id for s in samples}))
+    samples = [s for s in samples if s.obj_id in set(objects)]
+    train_s, val_s = _split_val(samples, config.val_fraction, config.train.seed)
+    model = dataclasses.replace(config.model, object_ids=tuple(objects))
+    model = default_capacities(model, train_s, margin=config.capacity_margin)
+    batches = InstanceBatches(train_s, objects, config.train.batch_size, model.n_points,
+                              config.n_model_points, seed=config.train.seed)
+    tcfg = dataclasses.replace(config.train, out_dir=os.fspath(out_dir), progress=progress,
+                               decay_steps=config.train.decay_steps or batches.steps_per_epoch)
+    config = dataclasses.replace(config, objects=tuple(objects), model=model, train=tcfg)
+    net = InstancePoseNet(model)
+    evaluate = None
+    if val_s:
+        val_eval = val_s[: config.eval_samples]
+
+        def evaluate(state):
+            from ssconv_jax.evaluate import evaluate_predictor
+
+            pred = make_predictor(net, {"params": state.params, "batch_stats": state.batch_stats})
+            res = evaluate_predictor(pred, val_eval, batch_size=min(16, len(val_eval)),
+                                     n_points=model.n_points, progress=False)
+            return {"val_accuracy": res.mean_accuracy,
+                    "val_rot_deg": float(np.median(res.column("r_err_deg"))),
+                    "val_trans_mm": float(1000 * np.median(res.column("t_err_m")))}
+
+    task = instance_task(net, config.augment_rot_deg, config.augment_trans_m, config.augment_so3,
+                         config.vote_weight, evaluate=evaluate,
+                         best_metric="val_accuracy" if val_s else None)
+    t0 = time.time()
+    state, summary = run_training(task, tcfg, batches, resume=resume,
+                                  meta={"run": config.to_dict(), "task": "instance"},
+                                  stop_after=stop_after, callback=check_overflow)
+    summary["train_seconds"] = time.time() - t0
+    summary["config"] = config.to_dict()
+    summary["n_train"], summary["n_val"] = len(train_s), len(val_s)
+    return {"state": state, "summary": summary}
+
+
+def load_instance_model(run_dir, which: str = "best"):
+    """(net, variables, InstanceRunConfig) of a run folder; ``which`` = "best" (falls back to
+    the latest checkpoint when the run has no best/) or "latest"."""
+    from ssconv_jax.models.instance import InstancePoseNet
+    from ssconv_jax.train import BEST_DIR, CHECKPOINT_DIR, latest_step, load_run_config, restore_checkpoint
+
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").exists():
+        raise FileNotFoundError(f"checkpoint: {run_dir} is not a run folder (no config.json)")
+    _, meta = load_run_config(run_dir)
+    if meta.get("task") != "instance":
+        raise ValueError(f"checkpoint: {run_dir} holds a {meta.get('task')!r} run, not 'instance'")
+    config = InstanceRunConfig.from_dict(meta["run"])
+    where = run_dir / BEST_DIR
+    if which == "latest" or not where.exists() or latest_step(where) is None:
+        where = run_dir / CHECKPOINT_DIR
+    if latest_step(where) is None:
+        raise FileNotFoundError(f"checkpoint: no checkpoint under {run_dir}")
+    ckpt = restore_checkpoint(where)
+    variables = {"params": ckpt["params"], "batch_stats": ckpt["batch_stats"]}
+    return InstancePoseNet(config.model), variables, config
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_instance(run_dir, dataset=None, split: str | None = None, objects=None,
+                      n_iter: int | None = None, out_dir=None, progress: bool = True,
+                      which: str = "best", batch_size: int = 16, samples=None, names=None):
+    """Score a trained run on a BOP split (default: the run's dataset and test split).
+
+    Writes ``results.json`` (summary + per-sample rows) and ``results_bop.csv`` into
+    ``out_dir`` (default: the run folder). ``names`` maps object ids to names for the table.
+    Returns the EvalResult.
+    """
+    from ssconv_jax.evaluate import evaluate_predictor
+    from ssconv_jax.pipelines.instance import make_predictor
+
+    net, variables, config = load_instance_model(run_dir, which)
+    known = set(config.model.object_ids)
+    if samples is None:
+        dataset = dataset or config.dataset
+        split = split or config.test_split
+        want = objects or tuple(sorted(known))
+        missing = sorted(set(want) - known)
+        if missing:
+            raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+        samples = load_split(dataset, split, want, config.mask, progress)
+    pred = make_predictor(net, variables, n_iter=n_iter)
+    res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.n_points,
+                             progress=progress, names=names)
+    out_dir = Path(out_dir or run_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    res.to_json(out_dir / RESULTS_FILE)
+    res.write_bop_csv(out_dir / "results_bop.csv")
+    return res
+
+
+# ----------------------------------------------------------------------------- prediction
+def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_iter=None,
+                     which: str = "best", seed: int = 0) -> dict:
+    """Pose of one segmented cloud: points (P, 3) metres (camera frame), rgb (P, 3) in [0, 1]
+    (grey when None). The cloud is resampled to the network's N points. Returns
+    {"R", "t", "R1", "t1", "obj_id", "n_points_in", "time_s"} (time_s includes compilation)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ssconv_jax.data.batching import choose_indices
+    from ssconv_jax.pipelines.instance import object_index
+
+    net, variables, config = load_instance_model(run_dir, which)
+    points = np.asarray(points, np.float32)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"points: expected a non-empty (P, 3) cloud, got shape {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points: contains NaN or inf")
+    rgb = np.full_like(points, 0.5) if rgb is None else np.asarray(rgb, np.float32)
+    if rgb.shape != points.shape:
+        raise ValueError(f"rgb: shape {rgb.shape} differs from points {points.shape}")
+    ids = config.model.object_ids
+    if obj_id is None:
+        if len(ids) != 1:
+            raise ValueError(f"obj_id: the network knows several objects {ids}; say which one")
+        obj_id = ids[0]
+    oi = object_index([obj_id], ids)
+    idx, _ = choose_indices(len(points), config.model.n_points, np.random.default_rng(seed))
+    run = jax.jit(lambda v, p, c, m, o: net.apply(v, p, c, m, o, train=False, n_iter=n_iter))
+    t0 = time.time()
+    out = run(variables, jnp.asarray(points[idx][None]), jnp.asarray(rgb[idx][None]),
+              jnp.ones((1, len(idx)), bool), jnp.asarray(oi))
+    out = {k: np.asarray(v)[0] for k, v in out.items() if k in ("R", "t", "R1", "t1", "overflow")}
+    if out.pop("overflow"):
+        from ssconv_jax._checks import CapacityOverflowError
+
+        raise CapacityOverflowError("points: this cloud needs more rows than the network's capacities")
+    out.update(obj_id=int(obj_id), n_points_in=int(len(points)), time_s=time.time() - t0)
+    return out
+
+
+# ----------------------------------------------------------------------------- demo
+def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, overrides=None,
+             resume: bool = True) -> dict:
+    """Generate the preset's synthetic BOP dataset (if absent), train, evaluate on the held-out
+    test split, print the per-object ADD(-S) table. Returns a summary dict (also results.json)."""
+    from ssconv_jax.data.synth import generate_bop_dataset
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown {preset!r}; choose one of {sorted(PRESETS)}")
+    p = PRESETS[preset]
+    out_dir = Path(out_dir)
+    data_dir = out_dir / "data"
+    t0 = time.time()
+    synth = dict(p["synth"])
+    if not (data_dir / "models" / "models_info.json").exists() or not (data_dir / "test").exists():
+        print(f"generating the synthetic dataset in {data_dir} ...")
+        info = generate_bop_dataset(data_dir, synth["n_train"], synth["n_test"], synth["objects"],
+                                    seed=0, workers=synth["workers"], progress=progress)
+        print(f"  {info['frames']} in {info['seconds']:.0f} s")
+    t_data = time.time() - t0
+    run = InstanceRunConfig.from_dict({**p["run"], "dataset": os.fspath(data_dir),
+                                       "objects": synth["objects"]})
+    run = apply_overrides(run, overrides)
+    run_dir = out_dir / "run"
+    t1 = time.time()
+    trained = train_instance(run, run_dir, resume=resume, progress=progress)
+    t_train = time.time() - t1
+    t2 = time.time()
+    from ssconv_jax.data.meshes import object_library
+
+    names = {k: v.name for k, v in object_library().items()}
+    res = evaluate_instance(run_dir, progress=progress, names=names)
+    t_eval = time.time() - t2
+    summary = {
+        "preset": preset, "mean_accuracy": res.mean_accuracy, "per_object": res.per_object,
+        "n_test": len(res.rows), "seconds": {"data": t_data, "train": t_train, "eval": t_eval,
+                                              "total": time.time() - t0},
+        "throughput": res.throughput, "run_dir": os.fspath(run_dir),
+        "train": {k: v for k, v in trained["summary"].items() if k not in ("config",)},
+    }
+    with open(out_dir / "demo_summary.json", "w") as f:
+        json.dump(summary, f, indent=2, default=str)
+    return {"summary": summary, "table": res.table, "result": res}

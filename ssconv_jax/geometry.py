@@ -18,6 +18,7 @@ __all__ = [
     "gram_schmidt",
     "irreps_wigner_d",
     "random_jitter_rotation",
+    "rotate_features",
     "rotation_from_6d",
 ]
 

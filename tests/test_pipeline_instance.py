@@ -57,7 +57,8 @@ def test_augment_moves_labels_with_the_cloud(samples):
     a = augment({k: jnp.asarray(v) for k, v in b.items()}, jax.random.PRNGKey(0), so3=True)
     # the cloud in the object's frame, R^T (p - t), is unchanged: labels moved with the cloud
     before = np.einsum("bji,bnj->bni", b["R"], b["points"] - b["t"][:, None])
-    after = np.einsum("bji,bnj->bni", np.asarray(a["R"]), np.asarray(a["points"]) - np.asarray(a["t"])[:, None])
+    pa, ra, ta = (np.asarray(a[k]) for k in ("points", "R", "t"))
+    after = np.einsum("bji,bnj->bni", ra, pa - ta[:, None])
     np.testing.assert_allclose(after, before, atol=2e-6)
     assert np.abs(np.asarray(a["points"]) - b["points"]).max() > 1e-2  # it did move
 
@@ -94,7 +95,8 @@ def test_train_resume_evaluate_predict_cli(foreign, tmp_path, capsys):
     from ssconv_jax.pipelines.instance_run import InstanceRunConfig, train_instance
 
     run = InstanceRunConfig.from_dict({**TINY_RUN, "dataset": str(foreign)})
-    train_instance(run, tmp_path / "split", progress=False, stop_after=2)
+    first = train_instance(run, tmp_path / "split", progress=False, stop_after=2)
+    assert first["summary"]["compile_count"] == 1  # no recompilation after the first step
     assert main(base + ["--out", str(tmp_path / "split")]) == 0
     a, b = _params_of(tmp_path / "full"), _params_of(tmp_path / "split")
     assert int(a["step"]) == int(b["step"]) == 4
@@ -134,3 +136,24 @@ def test_train_resume_evaluate_predict_cli(foreign, tmp_path, capsys):
               "--depth", str(scene / "depth" / "000000.png"),
               "--mask", str(scene / "mask_visib" / "000000_000000.png"),
               "--camera", str(foreign / "camera.json"), "--obj-id", "5"])
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_tiny(tmp_path, capsys):
+    """The demo command with a tiny schedule: data generation, training, evaluation, table."""
+    args = ["demo", "--out", str(tmp_path / "demo"), "--quiet",
+            "--set", "train.steps=6", "--set", "train.batch_size=4", "--set", "train.eval_every=3",
+            "--set", "train.checkpoint_every=3", "--set", "model.n_points=64"]
+    from ssconv_jax.pipelines import instance_run
+
+    old = instance_run.PRESETS["cpu"]["synth"]
+    instance_run.PRESETS["cpu"]["synth"] = dict(old, n_train=6, n_test=2, objects=(1, 2), workers=1)
+    try:
+        assert main(args) == 0
+    finally:
+        instance_run.PRESETS["cpu"]["synth"] = old
+    out = capsys.readouterr().out
+    assert "mean ADD(-S) accuracy" in out and "mug" in out
+    summary = json.loads((tmp_path / "demo" / "demo_summary.json").read_text())
+    assert summary["n_test"] == 4 and 0.0 <= summary["mean_accuracy"] <= 1.0
+    assert (tmp_path / "demo" / "run" / "training.png").exists()

@@ -13,6 +13,7 @@ cloud about its centroid: rotating the input by Q gives (Q R, Q t) (see tests/te
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import flax.linen as nn
@@ -41,7 +42,10 @@ class InstancePoseConfig:
     level_capacities: row capacity of each backbone level (None: N, never overflows).
     steer_capacities / dilate_capacities: rows of each re-voxelised level and of its dilating
         conv's output in Feature-Steering (None: N and min(3 N, grid volume)).
-    two_stage: add the Feature-Steering refinement stage. n_iter: refinement passes at test time.
+    interpolation: Tensor-to-Point: "trilinear" (8 surrounding voxel centres) or "nearest3"
+        (the original's 3 nearest centres with inverse-distance weights).
+    two_stage: add the Feature-Steering refinement stage. n_iter: refinement passes in eval mode
+        (training always makes one, as in the paper).
     bn_momentum: batch-norm running-statistics momentum (flax convention: 0.99 = the original's
         PyTorch 0.01, right for long runs; short runs need ~0.9, or the eval-mode statistics
         still carry their initial values).
@@ -59,6 +63,7 @@ class InstancePoseConfig:
     level_capacities: tuple[int, ...] | None = None
     steer_capacities: tuple[int, ...] | None = None
     dilate_capacities: tuple[int, ...] | None = None
+    interpolation: str = "trilinear"
     two_stage: bool = True
     steer_levels: tuple[int, ...] | None = None
     n_iter: int = 1
@@ -69,6 +74,8 @@ class InstancePoseConfig:
     dataflow: str = "table"
 
     def __post_init__(self):
+        if self.interpolation not in ("trilinear", "nearest3"):
+            raise ValueError(f"interpolation: unknown {self.interpolation!r}; use trilinear or nearest3")
         if self.head not in HEADS:
             raise ValueError(f"head: unknown {self.head!r}; choose one of {sorted(HEADS)}")
         if isinstance(self.backbone, dict):  # from JSON / YAML
@@ -160,7 +167,8 @@ class InstancePoseNet(nn.Module):
                                                capacity=cfg.input_capacity))(points, feats, valid)
         levels = Backbone(spec, lv_caps, dropout=cfg.dropout, dataflow=cfg.dataflow,
                           momentum=cfg.bn_momentum, name="backbone")(vg.st, train=train)
-        level_feats = [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point([st], p, o, [vs], v))(
+        interp = functools.partial(tensor_to_point, method=cfg.interpolation)
+        level_feats = [jax.vmap(lambda st, p, o, v, vs=vs: interp([st], p, o, [vs], v))(
             st, points, vg.origin, valid) for st, vs in zip(levels, cfg.level_voxel_sizes, strict=True)]
         irreps = [str(x.irreps) for x in levels]
         cat_irreps = "+".join(irreps)
@@ -177,9 +185,10 @@ class InstancePoseNet(nn.Module):
                 k in cfg.steer_levels for k in range(len(levels))]
             steering = FeatureSteering(irreps, cfg.level_voxel_sizes, cfg.level_shapes, st_caps,
                                        dl_caps, refine, cfg.dropout, cfg.dataflow, cfg.bn_momentum,
-                                       name="steering")
+                                       cfg.interpolation, name="steering")
             head2 = head_cls(cat_irreps, n_obj, name="head2", **head_kw)
-            for _ in range(cfg.n_iter if n_iter is None else int(n_iter)):
+            passes = (cfg.n_iter if not train else 1) if n_iter is None else int(n_iter)
+            for _ in range(passes):
                 q, f2, ovf, drp = steering(level_feats, points, valid, R, t, train=train)
                 cq = _centroid(q, valid)
                 rel2 = (q - cq[:, None]) / cfg.scale

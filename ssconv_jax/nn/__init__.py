@@ -6,13 +6,16 @@ from ssconv_jax.nn.dropout import FieldDropout
 from ssconv_jax.nn.net import SSConvNet
 from ssconv_jax.nn.norm import SteerableBatchNorm
 from ssconv_jax.nn.pool import AvgPool
+from ssconv_jax.nn.steering import FeatureSteering, steer
 
 __all__ = [
     "AvgPool",
+    "FeatureSteering",
     "FieldDropout",
     "SSConv",
     "SSConvBlock",
     "SSConvNet",
     "SteerableBatchNorm",
     "kernel_of",
+    "steer",
 ]

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from ssconv_jax._checks import as_irreps
 from ssconv_jax.conv import DEFAULT_DATAFLOW
 from ssconv_jax.geometry import rotate_features
-from ssconv_jax.interp import trilinear_interpolate
+from ssconv_jax.interp import INTERPOLATIONS
 from ssconv_jax.nn.block import SSConvBlock
 from ssconv_jax.voxelize import voxelize
 
@@ -46,6 +46,7 @@ class FeatureSteering(nn.Module):
         refine: per level, whether it is re-voxelised and refined by the two SS-Conv blocks
             (the paper: all). A level left out passes on its steered features D^T f unchanged
             (still exactly invariant; saves the costly high-channel levels on a CPU).
+        interpolation: "trilinear" or "nearest3" (see interp.py), back to the points.
 
     Call ``(features, points, valid, R, t, train)`` with per-level features (B, N, C_k);
     returns (steered points q (B, N, 3), refined per-point features (B, N, sum C_k),
@@ -61,6 +62,7 @@ class FeatureSteering(nn.Module):
     dropout: float = 0.015
     dataflow: str = DEFAULT_DATAFLOW
     momentum: float = 0.99
+    interpolation: str = "trilinear"
 
     @nn.compact
     def __call__(self, features, points, valid, R, t, train: bool = True):
@@ -83,7 +85,7 @@ class FeatureSteering(nn.Module):
             x = SSConvBlock(irreps, dropout=self.dropout, dataflow=self.dataflow,
                             momentum=self.momentum, name=f"level{k}_subm")(x, train=train)
             g = (q - vg.origin[:, None, :]) / self.voxel_sizes[k]
-            fk, _ = jax.vmap(trilinear_interpolate)(x, g, valid)
+            fk, _ = jax.vmap(INTERPOLATIONS[self.interpolation])(x, g, valid)
             outs.append(fk)
             overflow = overflow | x.overflow | vg.st.overflow
             dropped = dropped + vg.n_dropped

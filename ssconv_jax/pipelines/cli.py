@@ -45,6 +45,9 @@ def run_demo_cmd(args) -> int:
     out = run_demo(args.out, args.preset, progress=not args.quiet, overrides=args.set)
     s = out["summary"]
     _print_eval(out["result"], "held-out synthetic test frames")
+    eq = s["equivariance"]
+    print(f"equivariance of the trained network under the 23 non-identity grid rotations of the "
+          f"input: max |R_Q - Q R| = {eq['R_abs']:.1e}, max |t_Q - Q t| = {eq['trans_mm']:.2e} mm")
     sec = s["seconds"]
     print(f"time: data {sec['data']:.0f} s, training {sec['train']:.0f} s, evaluation "
           f"{sec['eval']:.0f} s, total {sec['total'] / 60:.1f} min")

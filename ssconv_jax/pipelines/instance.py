@@ -10,6 +10,8 @@ Everything the ``ssconv-jax train / evaluate / predict / demo`` commands do is a
 
 from __future__ import annotations
 
+import functools
+
 import e3nn_jax as e3nn
 import jax
 import jax.numpy as jnp
@@ -22,8 +24,9 @@ from ssconv_jax.losses import masked_mean, point_matching_loss
 from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
 from ssconv_jax.train import TrainTask
 
-__all__ = ["InstanceBatches", "augment", "check_overflow", "instance_task", "make_predictor",
-           "object_index"]
+__all__ = ["InstanceBatches", "augment", "check_overflow", "default_capacities", "eval_apply",
+           "instance_task",
+           "make_predictor", "object_index", "pose_equivariance_error", "vote_loss"]
 
 MODEL_KEYS = ("points", "rgb", "valid_points", "obj_index")
 
@@ -152,14 +155,20 @@ def check_overflow(step: int, metrics) -> None:
             "dilate_capacities) or a larger capacity margin")
 
 
+@functools.lru_cache(maxsize=32)
+def eval_apply(config: InstancePoseConfig, n_iter: int | None = None):
+    """The jitted eval-mode ``apply(variables, points, rgb, valid, obj_index)`` of a network
+    config, cached per (config, n_iter) so that periodic validation, the final evaluation,
+    equivariance checks and predictions in one process compile it once per batch shape."""
+    net = InstancePoseNet(config)
+    return jax.jit(lambda v, p, c, m, o: net.apply(v, p, c, m, o, train=False, n_iter=n_iter))
+
+
 def make_predictor(net: InstancePoseNet, variables, n_iter: int | None = None):
     """Jitted ``predict(batch) -> (R (B, 3, 3), t (B, 3))`` in eval mode; raises
     CapacityOverflowError when a cloud did not fit the network's capacities."""
     object_ids = net.config.object_ids
-
-    @jax.jit
-    def run(variables, points, rgb, valid, obj_index):
-        return net.apply(variables, points, rgb, valid, obj_index, train=False, n_iter=n_iter)
+    run = eval_apply(net.config, n_iter)
 
     def predict(batch):
         b = add_model_inputs(batch, object_ids) if "obj_index" not in batch else batch
@@ -189,3 +198,32 @@ def default_capacities(config: InstancePoseConfig, samples, margin: float = 1.25
         steer_capacities=config.steer_capacities or cap["steer"],
         dilate_capacities=config.dilate_capacities or cap["dilate"],
     )
+
+
+def pose_equivariance_error(net: InstancePoseNet, variables, batch: dict, rotations=None,
+                            n_iter: int | None = None) -> dict:
+    """How far the predicted pose is from rotating with the input: for each rotation Q (default:
+    the 23 non-identity grid rotations) the cloud is rotated about the camera origin and
+    (R, t) compared with (Q R, Q t). Returns {"R_abs": max |R_Q - Q R| (entries of the
+    matrices), "rot_deg": the largest angle between R_Q and Q R (arccos-limited: ~0.1 deg
+    floor in float32), "trans_mm": max |t_Q - Q t|, "per_rotation": [(R_abs, rot_deg,
+    trans_mm), ...]}: ~0 for the equivariant head; the MLP head's deviation is what the
+    original's non-equivariant heads cost."""
+    from ssconv_jax.equivariance import grid_rotations
+
+    rotations = grid_rotations()[1:] if rotations is None else np.asarray(rotations)
+    b = add_model_inputs(batch, net.config.object_ids) if "obj_index" not in batch else batch
+    run = eval_apply(net.config, n_iter)
+    args = [jnp.asarray(b[k]) for k in MODEL_KEYS]
+    base = run(variables, *args)
+    per = []
+    for Q in rotations:
+        Q = jnp.asarray(Q, jnp.float32)
+        out = run(variables, jnp.einsum("ij,bnj->bni", Q, args[0]), *args[1:])
+        r_abs = jnp.max(jnp.abs(out["R"] - Q @ base["R"]))
+        rot = jnp.rad2deg(geodesic_distance(out["R"], Q @ base["R"]))
+        tr = 1000 * jnp.linalg.norm(out["t"] - base["t"] @ Q.T, axis=-1)
+        per.append((float(r_abs), float(jnp.max(rot)), float(jnp.max(tr))))
+    per = np.asarray(per)
+    return {"R_abs": float(per[:, 0].max()), "rot_deg": float(per[:, 1].max()),
+            "trans_mm": float(per[:, 2].max()), "per_rotation": per.tolist()}

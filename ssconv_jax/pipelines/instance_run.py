@@ -122,16 +122,24 @@ def apply_overrides(config: InstanceRunConfig, overrides) -> InstanceRunConfig:
 
 
 # ----------------------------------------------------------------------------- presets
-#: Demo presets. "cpu": 4 objects, 512-point clouds, ~10 minutes of training on 2 cores.
-#: "gpu": all 12 objects, the paper's clouds (1024 points), longer schedule, all levels steered.
+#: Demo presets.
+#: "cpu" (<= 15 min on 2 cores): 4 objects (a symmetric can, camera, duck, stapler),
+#: LineMOD-like views (camera above the object, in-plane rotation +-30 deg, as on a table),
+#: 256-point clouds on a 32^3 grid of 1 cm voxels, the MLP head (it exploits the view prior and
+#: learns fastest in this budget; see the README for the measured comparison with the
+#: equivariant head), two stages with Feature-Steering refining the two finest levels.
+#: "gpu": all 12 objects over the full view sphere, the paper's clouds (1024 points, 64^3 grid
+#: of 5 mm voxels), the equivariant head, all levels steered, 30k steps.
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(
-        synth=dict(objects=(1, 2, 4, 8), n_train=200, n_test=40, workers=2),
+        synth=dict(objects=(2, 4, 8, 11), n_train=250, n_test=40, workers=2,
+                   elevation_deg=(10.0, 80.0), inplane_deg=(-30.0, 30.0)),
         run=dict(
-            model=dict(n_points=512, steer_levels=(0, 1), head="equivariant"),
-            train=dict(steps=900, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
-                       checkpoint_every=300, eval_every=300),
-            eval_samples=96,
+            model=dict(n_points=256, grid=32, voxel_size=0.01, head="mlp", steer_levels=(0, 1),
+                       bn_momentum=0.9, n_iter=2),
+            train=dict(steps=1000, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
+                       checkpoint_every=250, eval_every=250),
+            eval_samples=64,
         ),
     ),
     "gpu": dict(
@@ -309,11 +317,10 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
     """Pose of one segmented cloud: points (P, 3) metres (camera frame), rgb (P, 3) in [0, 1]
     (grey when None). The cloud is resampled to the network's N points. Returns
     {"R", "t", "R1", "t1", "obj_id", "n_points_in", "time_s"} (time_s includes compilation)."""
-    import jax
     import jax.numpy as jnp
 
     from ssconv_jax.data.batching import choose_indices
-    from ssconv_jax.pipelines.instance import object_index
+    from ssconv_jax.pipelines.instance import eval_apply, object_index
 
     net, variables, config = load_instance_model(run_dir, which)
     points = np.asarray(points, np.float32)
@@ -331,7 +338,7 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
         obj_id = ids[0]
     oi = object_index([obj_id], ids)
     idx, _ = choose_indices(len(points), config.model.n_points, np.random.default_rng(seed))
-    run = jax.jit(lambda v, p, c, m, o: net.apply(v, p, c, m, o, train=False, n_iter=n_iter))
+    run = eval_apply(config.model, n_iter)
     t0 = time.time()
     out = run(variables, jnp.asarray(points[idx][None]), jnp.asarray(rgb[idx][None]),
               jnp.ones((1, len(idx)), bool), jnp.asarray(oi))
@@ -344,12 +351,26 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
     return out
 
 
+def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None, which: str = "best"):
+    """:func:`~ssconv_jax.pipelines.instance.pose_equivariance_error` of a trained run on the
+    first ``n_samples`` clouds of its test split, under the 23 non-identity grid rotations."""
+    from ssconv_jax.data.batching import collate, make_example
+    from ssconv_jax.pipelines.instance import pose_equivariance_error
+
+    net, variables, config = load_instance_model(run_dir, which)
+    samples = load_split(config.dataset, split or config.test_split, config.model.object_ids,
+                         config.mask, progress=False)[:n_samples]
+    rng = np.random.default_rng(0)
+    batch = collate([make_example(s, rng, config.model.n_points, 16) for s in samples])
+    return pose_equivariance_error(net, variables, batch)
+
+
 # ----------------------------------------------------------------------------- demo
 def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, overrides=None,
              resume: bool = True) -> dict:
     """Generate the preset's synthetic BOP dataset (if absent), train, evaluate on the held-out
     test split, print the per-object ADD(-S) table. Returns a summary dict (also results.json)."""
-    from ssconv_jax.data.synth import generate_bop_dataset
+    from ssconv_jax.data.synth import SynthConfig, generate_bop_dataset
 
     if preset not in PRESETS:
         raise ValueError(f"preset: unknown {preset!r}; choose one of {sorted(PRESETS)}")
@@ -358,10 +379,12 @@ def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, 
     data_dir = out_dir / "data"
     t0 = time.time()
     synth = dict(p["synth"])
+    views = {k: tuple(synth[k]) for k in ("elevation_deg", "inplane_deg") if k in synth}
     if not (data_dir / "models" / "models_info.json").exists() or not (data_dir / "test").exists():
         print(f"generating the synthetic dataset in {data_dir} ...")
         info = generate_bop_dataset(data_dir, synth["n_train"], synth["n_test"], synth["objects"],
-                                    seed=0, workers=synth["workers"], progress=progress)
+                                    seed=0, config=SynthConfig(**views), workers=synth["workers"],
+                                    progress=progress)
         print(f"  {info['frames']} in {info['seconds']:.0f} s")
     t_data = time.time() - t0
     run = InstanceRunConfig.from_dict({**p["run"], "dataset": os.fspath(data_dir),
@@ -377,11 +400,13 @@ def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, 
     names = {k: v.name for k, v in object_library().items()}
     res = evaluate_instance(run_dir, progress=progress, names=names)
     t_eval = time.time() - t2
+    equi = trained_equivariance(run_dir, n_samples=16)  # = the evaluation batch: no recompile
     summary = {
         "preset": preset, "mean_accuracy": res.mean_accuracy, "per_object": res.per_object,
         "n_test": len(res.rows), "seconds": {"data": t_data, "train": t_train, "eval": t_eval,
                                               "total": time.time() - t0},
         "throughput": res.throughput, "run_dir": os.fspath(run_dir),
+        "equivariance": {k: v for k, v in equi.items() if k != "per_rotation"},
         "train": {k: v for k, v in trained["summary"].items() if k not in ("config",)},
     }
     with open(out_dir / "demo_summary.json", "w") as f:

@@ -136,3 +136,29 @@ def test_steering_a_posed_input_gives_the_features_of_the_input():
     posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
     wrong = np.asarray(run(variables, posed, rgb, eye, t))
     assert np.abs(wrong - base).max() > 1e-2
+
+
+def test_nearest3_matches_brute_force_knn_and_commutes_with_grid_rotations():
+    from ssconv_jax.interp import nearest3_interpolate
+
+    rng = np.random.default_rng(4)
+    irreps = e3nn.Irreps("1x0e + 1x1o")
+    coords = np.unique(rng.integers(0, 8, size=(150, 3)), axis=0)  # dense: neighbours are close
+    feats = rng.normal(size=(len(coords), irreps.dim)).astype(np.float32)
+    st = SparseTensor.from_coords(coords, feats, (8, 8, 8), irreps, capacity=len(coords))
+    g = (coords[:30] + rng.uniform(0.05, 0.95, size=(30, 3))).astype(np.float32)
+    ours, used = nearest3_interpolate(st, jnp.asarray(g))
+    d = np.linalg.norm(coords[None] + 0.5 - g[:, None], axis=-1)
+    for i in range(len(g)):
+        nn3 = np.argsort(d[i])[:3]
+        if d[i, nn3[-1]] > 1.5:  # outside the searched 3^3 block: not comparable
+            continue
+        w = 1.0 / d[i, nn3]
+        np.testing.assert_allclose(np.asarray(ours)[i], (w / w.sum()) @ feats[nn3], atol=1e-5)
+    base = np.floor(g).astype(int)
+    in_block = np.all(np.abs(coords[None] - base[:, None]) <= 1, axis=-1).sum(1)
+    np.testing.assert_array_equal(np.asarray(used), np.minimum(in_block, 3))
+    for R in grid_rotations()[1:4]:
+        fr, _ = nearest3_interpolate(rotate_sparse(st, R), jnp.asarray((g - 4.0) @ R.T + 4.0))
+        D = np.asarray(irreps.D_from_matrix(jnp.asarray(R, jnp.float32)))
+        np.testing.assert_allclose(np.asarray(fr), np.asarray(ours) @ D.T, atol=1e-5)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import os
 import time
@@ -312,7 +313,15 @@ def restore_checkpoint(path: str | os.PathLike, target: TrainState | None = None
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {directory}")
         if target is None:
-            skeleton = _abstract(manager.item_metadata(step))
+            # orbax warns that it cannot restore the item without a handler registry while it
+            # reads the metadata; the metadata is all we need here, so that warning is noise
+            absl_logger = logging.getLogger("absl")
+            level = absl_logger.level
+            absl_logger.setLevel(logging.ERROR)
+            try:
+                skeleton = _abstract(manager.item_metadata(step))
+            finally:
+                absl_logger.setLevel(level)
         else:
             skeleton = _abstract(target)
         return manager.restore(step, args=ocp.args.StandardRestore(skeleton))

@@ -1,5 +1,6 @@
 """Rotations and poses: Gram-Schmidt from two vectors, 6D -> matrix, geodesic distance, Euler
-jitter, pose composition, and Wigner-D of a feature type (the kernels' convention).
+jitter, pose composition, and features rotated by the Wigner-D of their type (the kernels'
+convention).
 
 All functions are pure jnp and broadcast over leading batch axes. Rotations act on column
 vectors (x' = R x); a pose (R, t) maps model points to the camera: p = R m + t.
@@ -16,7 +17,6 @@ __all__ = [
     "euler_rotation",
     "geodesic_distance",
     "gram_schmidt",
-    "irreps_wigner_d",
     "random_jitter_rotation",
     "rotate_features",
     "rotation_from_6d",
@@ -72,16 +72,6 @@ def random_jitter_rotation(key, shape=(), max_deg: float = 5.0):
     """Rotations (*shape, 3, 3) with each Euler angle uniform in +-max_deg degrees."""
     ang = jax.random.uniform(key, tuple(shape) + (3,), minval=-1.0, maxval=1.0)
     return euler_rotation(ang * jnp.deg2rad(max_deg))
-
-
-def irreps_wigner_d(irreps, R):
-    """Block-diagonal D(R) (..., dim, dim) of a feature type, from ``Irreps.D_from_matrix`` (the
-    convention the steerable kernels are equivariant under; l = 1 block = R)."""
-    irreps = e3nn.Irreps(irreps)
-    fn = irreps.D_from_matrix
-    for _ in range(R.ndim - 2):
-        fn = jax.vmap(fn)
-    return fn(R)
 
 
 def rotate_features(features, irreps, R, inverse: bool = False):

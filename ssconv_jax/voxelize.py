@@ -12,15 +12,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ssconv_jax._checks import as_irreps
+from ssconv_jax.neighbors import _EMPTY, _decode, _encode
 from ssconv_jax.sparse import SparseTensor
 
 __all__ = ["RGB_MEAN", "VoxelGrid", "lookup_sites", "point_features", "voxelize"]
 
 RGB_MEAN = (0.485, 0.456, 0.406)
-_EMPTY = np.iinfo(np.int32).max
 
 
 class VoxelGrid(NamedTuple):
@@ -43,11 +42,6 @@ def point_features(rgb, valid=None):
     zero on invalid points. Irreps ``4x0e`` (colour is rotation invariant)."""
     f = jnp.concatenate([jnp.ones(rgb.shape[:-1] + (1,), rgb.dtype), rgb - jnp.asarray(RGB_MEAN)], -1)
     return f if valid is None else jnp.where(valid[..., None], f, 0)
-
-
-def _keys(idx, ok, shape):
-    X, Y, Z = shape
-    return jnp.where(ok, (idx[..., 0] * Y + idx[..., 1]) * Z + idx[..., 2], _EMPTY).astype(jnp.int32)
 
 
 def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 64), center=None,
@@ -88,7 +82,7 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
     idx = jnp.floor((points - origin) / voxel_size).astype(jnp.int32)
     inside = jnp.all((idx >= 0) & (idx < jnp.asarray(shape)), axis=-1)
     ok = valid & inside
-    keys = _keys(idx, ok, shape)
+    keys = _encode(idx, ok, shape)  # the rulebooks' int32 keys
     order = jnp.argsort(keys)
     sk = keys[order]
     new = jnp.concatenate([sk[:1] != _EMPTY, (sk[1:] != sk[:-1]) & (sk[1:] != _EMPTY)])
@@ -100,9 +94,7 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
     mask = cnt > 0
     feats = fsum / jnp.maximum(cnt, 1.0)[:, None]
     site_key = jnp.full((cap + 1,), _EMPTY, jnp.int32).at[seg].min(sk)[:cap]
-    X, Y, Z = shape
-    coords = jnp.stack([site_key // (Y * Z), (site_key // Z) % Y, site_key % Z], -1)
-    coords = jnp.where(mask[:, None], coords, jnp.asarray(shape, jnp.int32)).astype(jnp.int32)
+    coords = jnp.where(mask[:, None], _decode(site_key, shape), jnp.asarray(shape, jnp.int32))
     feats = jnp.where(mask[:, None], feats, 0)
     row_sorted = jnp.where(seg < cap, seg, -1).astype(jnp.int32)
     point_row = jnp.zeros((n,), jnp.int32).at[order].set(row_sorted)
@@ -117,11 +109,11 @@ def lookup_sites(st: SparseTensor, coords):
     Sort + searchsorted on int32 keys, like the rulebooks; queries outside the grid give -1.
     """
     shape = st.spatial_shape
-    keys = _keys(st.coords, st.mask, shape)
+    keys = _encode(st.coords, st.mask, shape)
     order = jnp.argsort(keys).astype(jnp.int32)
     sk = keys[order]
     inside = jnp.all((coords >= 0) & (coords < jnp.asarray(shape)), axis=-1)
-    q = _keys(coords, inside, shape)
+    q = _encode(coords, inside, shape)
     pos = jnp.minimum(jnp.searchsorted(sk, q), sk.shape[0] - 1)
     hit = (sk[pos] == q) & inside
     return jnp.where(hit, order[pos], -1)

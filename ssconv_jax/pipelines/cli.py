@@ -6,16 +6,10 @@ inside the command functions so that ``ssconv-jax --help`` stays fast.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
-
-def _ids(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated object ids, got {text!r}") from None
+from ssconv_jax.data.cli import _ids
 
 
 def _names(kind: str):

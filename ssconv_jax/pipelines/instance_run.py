@@ -218,7 +218,8 @@ def train_instance(config: InstanceRunConfig, out_dir, resume: bool = True, prog
             raise ValueError("config.dataset: no dataset root given (and no samples passed)")
         samples = load_split(config.dataset, config.train_split, config.objects, config.mask, progress)
     objects = config.objects or tuple(sorted({s.obj_id for s in samples}))
-    samples = [s for s in samples if s.obj_id in set(objects)]
+    keep = set(objects)
+    samples = [s for s in samples if s.obj_id in keep]
     train_s, val_s = _split_val(samples, config.val_fraction, config.train.seed)
     model = dataclasses.replace(config.model, object_ids=tuple(objects))
     model = default_capacities(model, train_s, margin=config.capacity_margin)
@@ -351,15 +352,19 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
     return out
 
 
-def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None, which: str = "best"):
+def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None, which: str = "best",
+                         samples=None):
     """:func:`~ssconv_jax.pipelines.instance.pose_equivariance_error` of a trained run on the
-    first ``n_samples`` clouds of its test split, under the 23 non-identity grid rotations."""
+    first ``n_samples`` clouds of its test split (or of ``samples``), under the 23
+    non-identity grid rotations."""
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.pipelines.instance import pose_equivariance_error
 
     net, variables, config = load_instance_model(run_dir, which)
-    samples = load_split(config.dataset, split or config.test_split, config.model.object_ids,
-                         config.mask, progress=False)[:n_samples]
+    if samples is None:
+        samples = load_split(config.dataset, split or config.test_split, config.model.object_ids,
+                             config.mask, progress=False)
+    samples = samples[:n_samples]
     rng = np.random.default_rng(0)
     batch = collate([make_example(s, rng, config.model.n_points, 16) for s in samples])
     return pose_equivariance_error(net, variables, batch)
@@ -398,9 +403,12 @@ def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, 
     from ssconv_jax.data.meshes import object_library
 
     names = {k: v.name for k, v in object_library().items()}
-    res = evaluate_instance(run_dir, progress=progress, names=names)
+    cfg = trained["summary"]["config"]
+    test = load_split(cfg["dataset"], cfg["test_split"], cfg["objects"], cfg["mask"], progress)
+    res = evaluate_instance(run_dir, progress=progress, names=names, samples=test)
     t_eval = time.time() - t2
-    equi = trained_equivariance(run_dir, n_samples=16)  # = the evaluation batch: no recompile
+    # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
+    equi = trained_equivariance(run_dir, n_samples=16, samples=test)
     summary = {
         "preset": preset, "mean_accuracy": res.mean_accuracy, "per_object": res.per_object,
         "n_test": len(res.rows), "seconds": {"data": t_data, "train": t_train, "eval": t_eval,

@@ -323,20 +323,31 @@ def _diameter(vertices: np.ndarray) -> float:
     return float(np.sqrt(d2.max()))
 
 
-@lru_cache(maxsize=None)
-def _build(obj_id: int) -> ObjectModel:
-    name, builder, symmetric = _BUILDERS[obj_id]
-    verts, faces, colors = [], [], []
+def assemble_parts(parts: list[_Part], max_edge: float = MAX_EDGE):
+    """Subdivide the parts (no edge longer than ``max_edge``, metres), colour their vertices by
+    pattern and concatenate them.
+
+    Returns:
+        vertices (V, 3) float64, faces (F, 3) int64, vertex colours (V, 3) uint8 and the index
+        of the part each face comes from (F,) int64.
+    """
+    verts, faces, colors, owner = [], [], [], []
     offset = 0
-    for part in builder():
-        v, f = subdivide_to_size(part.vertices, part.faces, max_edge=MAX_EDGE, max_iter=20)
+    for k, part in enumerate(parts):
+        v, f = subdivide_to_size(part.vertices, part.faces, max_edge=max_edge, max_iter=20)
         verts.append(v)
         faces.append(f + offset)
         colors.append(_part_colors(v, part))
+        owner.append(np.full(len(f), k, dtype=np.int64))
         offset += len(v)
-    v = np.concatenate(verts)
-    f = np.concatenate(faces).astype(np.int64)
-    c = np.concatenate(colors)
+    return (np.concatenate(verts), np.concatenate(faces).astype(np.int64),
+            np.concatenate(colors), np.concatenate(owner))
+
+
+@lru_cache(maxsize=None)
+def _build(obj_id: int) -> ObjectModel:
+    name, builder, symmetric = _BUILDERS[obj_id]
+    v, f, c, _ = assemble_parts(builder())
     lo, hi = v.min(axis=0), v.max(axis=0)
     v = v - (lo + hi) / 2.0
     if symmetric:  # the revolution axis must pass through the bbox centre: snap x, y exactly

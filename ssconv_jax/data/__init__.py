@@ -9,6 +9,8 @@ Modules (import them directly; this package imports nothing heavy):
 * :mod:`~ssconv_jax.data.synth`    synthetic frames and ``generate_bop_dataset`` (BOP layout)
 * :mod:`~ssconv_jax.data.bop`      BOP reader (lm, lmo, synthetic)
 * :mod:`~ssconv_jax.data.linemod`  DenseFusion ``Linemod_preprocessed`` reader
+* :mod:`~ssconv_jax.data.nocs`     NOCS (REAL275 / CAMERA) reader: ``NocsDataset``, ``read_frame``,
+  ``instance_points``, ``load_published_gts`` (pickles, opt-in), ``umeyama_similarity``
 * :mod:`~ssconv_jax.data.sample`   ``ObjectSample``, back-projection, checked file loading
 * :mod:`~ssconv_jax.data.batching` fixed-size point sets and fixed-shape batches
 * :mod:`~ssconv_jax.data.errors`   ``DatasetFormatError`` (a ``ValueError`` naming the file)

@@ -10,6 +10,10 @@ object class, a translation offset and two rotation vectors. The pose is then
   3-vector offset and a 6D rotation. Not equivariant.
 * ``EquivariantPoseHead`` (ours): e3nn linear layers with gates; the outputs are three l = 1
   (1o) vectors, so rotating the input rotates o, a, b and hence (R, t) exactly.
+
+With ``n_scalars > 0`` a head also returns that many per-point scalars per class (the
+category-level network's size and NOCS votes); in the equivariant head they are 0e outputs,
+so they do not change when the input rotates.
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ class EquivariantPoseHead(nn.Module):
     irreps_in: object
     n_objects: int = 1
     hidden: Sequence[str] = ("64x0e + 32x1o + 16x2e", "64x0e + 32x1o")
+    n_scalars: int = 0
 
     @nn.compact
     def __call__(self, features, rel, obj_index, valid=None):
@@ -75,9 +80,14 @@ class EquivariantPoseHead(nn.Module):
                               e3nn.IrrepsArray("1x1o", rel)]).regroup()
         for i, irreps in enumerate(self.hidden):
             x = _gated_linear(x, irreps, f"linear{i}")
-        y = e3nn.flax.Linear(f"{3 * self.n_objects}x1o", name="out")(x)
-        v = y.array.reshape(y.shape[:-1] + (3 * self.n_objects, 3))
-        return _select(v, obj_index, self.n_objects)
+        n, k = self.n_objects, self.n_scalars
+        out_irreps = f"{3 * n}x1o" + (f" + {k * n}x0e" if k else "")
+        y = e3nn.flax.Linear(out_irreps, name="out")(x).array
+        v = y[..., :9 * n].reshape(y.shape[:-1] + (3 * n, 3))
+        v = _select(v, obj_index, n)
+        if not k:
+            return v
+        return v, _select(y[..., 9 * n:], obj_index, n)
 
 
 class MLPPoseHead(nn.Module):
@@ -86,16 +96,21 @@ class MLPPoseHead(nn.Module):
     irreps_in: object = None
     n_objects: int = 1
     hidden: Sequence[int] = (256, 128)
+    n_scalars: int = 0
 
     @nn.compact
     def __call__(self, features, rel, obj_index, valid=None):
         x = jnp.concatenate([rel, features], axis=-1)
         for i, h in enumerate(self.hidden):
             x = nn.relu(nn.Dense(h, name=f"dense{i}")(x))
-        y = nn.Dense(9 * self.n_objects, name="out")(x)
-        v = _select(y, obj_index, self.n_objects).reshape(y.shape[:2] + (3, 3))
+        n, k = self.n_objects, self.n_scalars
+        y = nn.Dense((9 + k) * n, name="out")(x)
+        v = _select(y[..., :9 * n], obj_index, n).reshape(y.shape[:2] + (3, 3))
         # a fixed 6D offset so that the initial rotation is well defined (identity-ish)
-        return v + jnp.asarray([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        v = v + jnp.asarray([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        if not k:
+            return v
+        return v, _select(y[..., 9 * n:], obj_index, n)
 
 
 HEADS = {"equivariant": EquivariantPoseHead, "mlp": MLPPoseHead}

@@ -24,11 +24,13 @@ __all__ = ["BACKBONES", "Backbone", "BackboneSpec", "backbone_spec"]
 @dataclass(frozen=True)
 class BackboneSpec:
     """stages: per stage, the multiplicities (m_0, m_1, m_2, m_3) of each block's output.
-    pool_last: also pool after the last stage (the published backbones do not)."""
+    pool_last: also pool after the last stage (the published backbones do not).
+    residual: add each block's input to its output where their types agree (x + block(x))."""
 
     name: str
     stages: tuple[tuple[tuple[int, ...], ...], ...]
     pool_last: bool = False
+    residual: bool = False
 
     @property
     def num_layers(self) -> int:
@@ -63,6 +65,12 @@ BACKBONES = {
         "plain12",
         _stages([(1, _m(1)), (1, _m(2)), (3, _m(2)), (1, _m(4)), (3, _m(4)), (1, _m(8)),
                  (1, _m(8)), (1, _m(16))], pools_after=(2, 6, 10)),
+    ),
+    # a deeper residual network (not in the paper: Fig. 4's third curve): Plain24Lite's plan
+    # with identity shortcuts around every block whose input and output types agree
+    "res24lite": BackboneSpec(
+        "res24lite", _stages([(3, _m(2)), (12, _m(4)), (9, _m(8))], pools_after=(6, 12, 18)),
+        residual=True,
     ),
     "plain24": BackboneSpec(
         "plain24", _stages([(3, _m(4)), (12, _m(8)), (9, _m(16))], pools_after=(6, 12, 18))
@@ -103,4 +111,4 @@ class Backbone(nn.Module):
         return SSConvNet(self.spec.stage_irreps(), dropout=self.dropout, parity=self.parity,
                          pool_last=self.spec.pool_last, level_capacities=self.level_capacities,
                          pair_capacity=self.pair_capacity, dataflow=self.dataflow,
-                         momentum=self.momentum, name="net")(st, train=train)
+                         momentum=self.momentum, residual=self.spec.residual, name="net")(st, train=train)

@@ -22,8 +22,9 @@ import jax.numpy as jnp
 
 from ssconv_jax.geometry import compose_poses
 from ssconv_jax.interp import tensor_to_point
-from ssconv_jax.models.backbones import Backbone, BackboneSpec, backbone_spec
+from ssconv_jax.models.backbones import BackboneSpec, backbone_spec
 from ssconv_jax.models.heads import HEADS, pose_from_votes
+from ssconv_jax.models.variants import VARIANTS, make_backbone
 from ssconv_jax.nn.steering import FeatureSteering
 from ssconv_jax.voxelize import point_features, voxelize
 
@@ -46,6 +47,9 @@ class InstancePoseConfig:
         (the original's 3 nearest centres with inverse-distance weights).
     two_stage: add the Feature-Steering refinement stage. n_iter: refinement passes in eval mode
         (training always makes one, as in the paper).
+    variant: the backbone's convolutions (models/variants.py): "ss" (SS-Conv, default), "st"
+        (the same steerable kernels, dense), "sp" (ordinary sparse) or "dense" (ordinary dense);
+        the variants other than "ss" need ``two_stage=False`` (Feature-Steering is SS-Conv).
     bn_momentum: batch-norm running-statistics momentum (flax convention: 0.99 = the original's
         PyTorch 0.01, right for long runs; short runs need ~0.9, or the eval-mode statistics
         still carry their initial values).
@@ -72,6 +76,7 @@ class InstancePoseConfig:
     head_hidden: tuple = field(default=None)
     # "table": measured 1.9x faster than gather_scatter (fwd + bwd) for Plain12 at these row counts
     dataflow: str = "table"
+    variant: str = "ss"
 
     def __post_init__(self):
         if self.interpolation not in ("trilinear", "nearest3"):
@@ -81,8 +86,14 @@ class InstancePoseConfig:
         if isinstance(self.backbone, dict):  # from JSON / YAML
             st = tuple(tuple(tuple(m) for m in stage) for stage in self.backbone["stages"])
             object.__setattr__(self, "backbone", BackboneSpec(
-                self.backbone["name"], st, bool(self.backbone.get("pool_last", False))))
+                self.backbone["name"], st, bool(self.backbone.get("pool_last", False)),
+                bool(self.backbone.get("residual", False))))
         backbone_spec(self.backbone)  # validates the name
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant: unknown {self.variant!r}; choose one of {VARIANTS}")
+        if self.variant != "ss" and self.two_stage:
+            raise ValueError(f"variant {self.variant!r}: only single-stage (two_stage=False); "
+                             "Feature-Steering is built from SS-Convs")
         if not self.object_ids:
             raise ValueError("object_ids: need at least one object id")
         n_levels = len(backbone_spec(self.backbone).stages)
@@ -165,8 +176,8 @@ class InstancePoseNet(nn.Module):
         feats = point_features(rgb, valid)
         vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, cfg.voxel_size, (cfg.grid,) * 3,
                                                capacity=cfg.input_capacity))(points, feats, valid)
-        levels = Backbone(spec, lv_caps, dropout=cfg.dropout, dataflow=cfg.dataflow,
-                          momentum=cfg.bn_momentum, name="backbone")(vg.st, train=train)
+        levels = make_backbone(cfg.variant, spec, lv_caps, dropout=cfg.dropout, dataflow=cfg.dataflow,
+                               momentum=cfg.bn_momentum, name="backbone")(vg.st, train=train)
         interp = functools.partial(tensor_to_point, method=cfg.interpolation)
         level_feats = [jax.vmap(lambda st, p, o, v, vs=vs: interp([st], p, o, [vs], v))(
             st, points, vg.origin, valid) for st, vs in zip(levels, cfg.level_voxel_sizes, strict=True)]

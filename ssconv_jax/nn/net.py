@@ -21,7 +21,8 @@ class SSConvNet(nn.Module):
     every stage but the last (or all, with ``pool_last``) an average pool halves the grid.
     ``level_capacities`` optionally sets the row capacity of each pooled level (default: the
     previous level's capacity, which cannot overflow). ``momentum``: batch-norm running
-    statistics (flax convention; the original's PyTorch 0.01 is 0.99 here).
+    statistics (flax convention; the original's PyTorch 0.01 is 0.99 here). ``residual``: add
+    each block's input to its output where their irreps agree (an identity shortcut).
 
     Returns the list of per-stage outputs (after their pool): the feature levels.
     """
@@ -35,6 +36,7 @@ class SSConvNet(nn.Module):
     pair_capacity: Sequence[int | None] | None = None
     dataflow: str = DEFAULT_DATAFLOW
     momentum: float = 0.99
+    residual: bool = False
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
@@ -45,9 +47,12 @@ class SSConvNet(nn.Module):
             pcap = None if self.pair_capacity is None else self.pair_capacity[s]
             rb = conv_rulebook(x, self.kernel_size, "submanifold", pair_capacity=pcap)
             for b, irreps in enumerate(stage):
-                x = SSConvBlock(irreps, self.kernel_size, dropout=self.dropout,
+                y = SSConvBlock(irreps, self.kernel_size, dropout=self.dropout,
                                 parity=self.parity, dataflow=self.dataflow,
                                 momentum=self.momentum, name=f"stage{s}_block{b}")(x, rb, train=train)
+                if self.residual and y.irreps == x.irreps:
+                    y = y.with_features(y.features + x.features)
+                x = y
             if s < n - 1 or self.pool_last:
                 cap = None if self.level_capacities is None else self.level_capacities[s]
                 x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)

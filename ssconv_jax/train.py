@@ -13,6 +13,11 @@ Batches come from ``batch_fn(step) -> {name: np.ndarray}``, which must be a pure
 checkpoint therefore sees the same data and randomness and ends with the same parameters as an
 uninterrupted one.
 
+Devices: the step runs data-parallel over ``TrainConfig.devices`` devices (default all; see
+:mod:`ssconv_jax.parallel`): the state is replicated, each batch split along its leading axis, and
+the loss and batch-norm statistics are means over the global batch, so 1 and N devices give the
+same run up to float summation order. One device is the same code path with a 1-device mesh.
+
 Step numbering: ``state.step`` counts applied updates. The update from ``state.step == s`` uses
 ``batch_fn(s)`` and produces ``state.step == s + 1``; log lines, checkpoints and evaluations are
 labelled by the updated count (1 ... ``steps``).
@@ -46,6 +51,8 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from flax import struct
+
+from ssconv_jax.parallel import make_mesh, replicate, replicated_sharding, shard_batch
 
 Batch = Mapping[str, np.ndarray]
 BatchFn = Callable[[int], Batch]
@@ -83,6 +90,9 @@ class TrainConfig:
       keep_checkpoints: periodic checkpoints kept; 0 keeps all.
       out_dir: run folder; None trains in memory and writes nothing.
       progress: show a tqdm progress bar.
+      devices: data-parallel devices (:func:`ssconv_jax.parallel.make_mesh`): None for all
+        devices, or a number n (the first n); every batch's leading axis must be divisible by
+        it. The state is replicated, each batch sharded along its leading axis.
     """
 
     steps: int = 1000
@@ -100,6 +110,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     out_dir: str | None = "runs/train"
     progress: bool = True
+    devices: int | None = None
 
     def __post_init__(self):
         for name in _INT_FIELDS:
@@ -112,6 +123,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.clip_norm must be > 0 or None, got {self.clip_norm!r}")
         if not (self.lr > 0 and self.decay_rate > 0):
             raise ValueError("TrainConfig.lr and decay_rate must be > 0")
+        if self.devices is not None and (isinstance(self.devices, bool)
+                                         or not isinstance(self.devices, (int, np.integer))
+                                         or self.devices < 1):
+            raise ValueError(f"TrainConfig.devices must be None (all devices) or an int >= 1, "
+                             f"got {self.devices!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of the fields (JSON serialisable)."""
@@ -130,7 +146,7 @@ class TrainConfig:
             raise ValueError(f"unknown TrainConfig key(s): {', '.join(map(repr, unknown))}; "
                              f"known keys: {', '.join(sorted(names))}")
         kwargs = dict(data)
-        for name in _INT_FIELDS:
+        for name in (*_INT_FIELDS, "devices"):
             if isinstance(kwargs.get(name), str):
                 kwargs[name] = int(kwargs[name])
         for name in (*_FLOAT_FIELDS, "clip_norm"):
@@ -268,10 +284,10 @@ def latest_step(directory: str | os.PathLike) -> int | None:
         manager.close()
 
 
-def _abstract(tree: Any) -> Any:
-    """Shape/dtype/sharding skeleton (on the default device) to restore into."""
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(tuple(x.shape), x.dtype, sharding=device), tree)
+def _abstract(tree: Any, sharding: jax.sharding.Sharding | None = None) -> Any:
+    """Shape/dtype/sharding skeleton to restore into (default: on the default device)."""
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(tuple(x.shape), x.dtype, sharding=sharding), tree)
 
 
 def save_checkpoint(directory: str | os.PathLike, state: TrainState, *,
@@ -441,6 +457,10 @@ class Trainer:
     ``trainer.step(state, batch)`` is a single ``jax.jit`` with ``state`` donated (its buffers are
     reused for the output, so do not touch the passed-in state afterwards). It is traced once per
     batch shape; :attr:`compile_count` lets tests assert that it is not recompiled.
+
+    The step runs on :attr:`mesh` (``config.devices`` devices): the state is replicated on it,
+    each batch sharded along its leading axis (:func:`ssconv_jax.parallel.shard_batch`), and the
+    output state replicated again.
     """
 
     def __init__(self, task: TrainTask, config: TrainConfig):
@@ -449,7 +469,9 @@ class Trainer:
         self.schedule = make_schedule(config)
         self.tx = make_optimizer(config)
         self.trace_count = 0
-        self._step = jax.jit(self._step_impl, donate_argnums=0)
+        self.mesh = make_mesh(config.devices)
+        self.replicated = replicated_sharding(self.mesh)
+        self._step = jax.jit(self._step_impl, donate_argnums=0, out_shardings=self.replicated)
 
     @property
     def compile_count(self) -> int:
@@ -458,7 +480,8 @@ class Trainer:
         return cache_size() if cache_size is not None else self.trace_count
 
     def init_state(self, example_batch: Batch) -> TrainState:
-        return init_train_state(self.task, self.config, example_batch)
+        """:func:`init_train_state`, replicated on the trainer's mesh."""
+        return replicate(init_train_state(self.task, self.config, example_batch), self.mesh)
 
     def _step_impl(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
         self.trace_count += 1  # python side effect: runs only while tracing
@@ -484,8 +507,11 @@ class Trainer:
         return new, out
 
     def step(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
-        """One update: (state at s, batch_fn(s)) -> (state at s + 1, metrics incl. loss/lr/grad_norm)."""
-        return self._step(state, batch)
+        """One update: (state at s, batch_fn(s)) -> (state at s + 1, metrics incl. loss/lr/grad_norm).
+
+        ``batch`` is the global batch (in every process, when multi-host); a state not yet on the
+        mesh (e.g. from :func:`init_train_state`) is replicated onto it first."""
+        return self._step(replicate(state, self.mesh), shard_batch(batch, self.mesh))
 
     def train(self, batch_fn: BatchFn, *, resume: bool = True, meta: Mapping[str, Any] | None = None,
               stop_after: int | None = None,
@@ -534,7 +560,8 @@ class _Run:
         save_run_config(out, cfg, meta)
         state = start_state
         if latest is not None:
-            state = self.ckpt.restore(latest, args=ocp.args.StandardRestore(_abstract(start_state)))
+            skeleton = _abstract(start_state, self.trainer.replicated)  # straight onto the mesh
+            state = self.ckpt.restore(latest, args=ocp.args.StandardRestore(skeleton))
             self.last_saved = latest
         restored = int(state.step)
         name = self.task_best_metric

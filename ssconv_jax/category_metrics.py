@@ -139,17 +139,17 @@ def _points_inside(u: np.ndarray, tol: float) -> np.ndarray:
 def _edge_face_points(corners_u: np.ndarray, tol: float) -> np.ndarray:
     """Points where the edges of a box (corners given in the other box's unit-cube frame) cross
     the unit cube's faces and lie inside the cube."""
-    a, b = corners_u[_EDGES[:, 0]], corners_u[_EDGES[:, 1]]  # (12, 3)
-    d = b - a
-    out = []
-    for k in range(3):
-        for side in (-1.0, 1.0):
-            ok = np.abs(d[:, k]) > 1e-15
-            s = np.where(ok, (side - a[:, k]) / np.where(ok, d[:, k], 1.0), -1.0)
-            ok &= (s >= -tol) & (s <= 1.0 + tol)
-            p = a[ok] + np.clip(s[ok], 0.0, 1.0)[:, None] * d[ok]
-            out.append(p[_points_inside(p, tol)])
-    return np.concatenate(out, axis=0)
+    a = corners_u[_EDGES[:, 0]][:, None, :]  # (12, 1, 3)
+    d = corners_u[_EDGES[:, 1]][:, None, :] - a
+    axis = np.repeat(np.arange(3), 2)  # the 6 faces: x = -1, x = 1, y = -1, ...
+    side = np.tile([-1.0, 1.0], 3)
+    a_k, d_k = a[:, :, axis], d[:, :, axis]  # (12, 1, 6)
+    ok = np.abs(d_k) > 1e-15
+    s = np.where(ok, (side - a_k) / np.where(ok, d_k, 1.0), -1.0)[:, 0, :]  # (12, 6)
+    ok = ok[:, 0, :] & (s >= -tol) & (s <= 1.0 + tol)
+    p = a + np.clip(s, 0.0, 1.0)[..., None] * d  # (12, 6, 3)
+    p = p[ok]
+    return p[_points_inside(p, tol)]
 
 
 def _hull_volume(points: np.ndarray) -> float:
@@ -157,13 +157,12 @@ def _hull_volume(points: np.ndarray) -> float:
 
     if len(points) < 4:
         return 0.0
-    centred = points - points.mean(0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[0] == 0 or sv[2] <= 1e-10 * sv[0]:
-        return 0.0  # flat: touching boxes
     try:
         return float(ConvexHull(points).volume)
-    except QhullError:  # nearly flat input; joggling gives the (tiny) volume
+    except QhullError:  # flat (touching boxes) or nearly so
+        sv = np.linalg.svd(points - points.mean(0), compute_uv=False)
+        if sv[0] == 0 or sv[2] <= 1e-10 * sv[0]:
+            return 0.0
         return float(ConvexHull(points, qhull_options="QJ").volume)
 
 

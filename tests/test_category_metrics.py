@@ -96,6 +96,34 @@ def test_rotated_boxes():
     assert iou_3d_aabb(a, one, b, one) == pytest.approx(1 / 3, abs=1e-10)
 
 
+def test_exact_iou_against_monte_carlo_and_invariances():
+    rng = np.random.default_rng(5)
+    for trial in range(3):
+        q1, q2 = (np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(2))
+        q1, q2 = q1 * np.sign(np.linalg.det(q1)), q2 * np.sign(np.linalg.det(q2))
+        a = srt(0.3, q1, rng.normal(0, 0.02, 3))
+        b = srt(0.25, q2, rng.normal(0, 0.02, 3))
+        s1, s2 = rng.uniform(0.3, 0.8, 3), rng.uniform(0.3, 0.8, 3)
+        exact = iou_3d(a, s1, b, s2)
+        assert exact == pytest.approx(iou_3d(b, s2, a, s1), abs=1e-12)
+        # a common similarity transform changes nothing
+        g = srt(1.7, rot("x", 33) @ rot("y", -71), (0.4, -1.0, 2.0))
+        assert iou_3d(g @ a, s1, g @ b, s2) == pytest.approx(exact, abs=1e-10)
+        # Monte Carlo over the union's bounding box (binomial std < 0.003 here)
+        c = np.concatenate([a[:3, :3] @ (s1 / 2 * (2 * np.array(sg) - 1)) + a[:3, 3]
+                            for sg in np.ndindex(2, 2, 2)] +
+                           [b[:3, :3] @ (s2 / 2 * (2 * np.array(sg) - 1)) + b[:3, 3]
+                            for sg in np.ndindex(2, 2, 2)]).reshape(-1, 3)
+        p = rng.uniform(c.min(0), c.max(0), (200_000, 3))
+
+        def inside(T, s, p=p):
+            return np.all(np.abs((p - T[:3, 3]) @ np.linalg.inv(T[:3, :3]).T) <= s / 2, axis=1)
+
+        ia, ib = inside(a, s1), inside(b, s2)
+        mc = (ia & ib).sum() / (ia | ib).sum()
+        assert exact == pytest.approx(mc, abs=0.012), trial
+
+
 def test_identical_nested_touching_disjoint():
     R = rot("x", 23) @ rot("z", 61)
     a = srt(0.3, R, (0.1, -0.2, 0.7))

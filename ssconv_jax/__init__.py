@@ -2,7 +2,8 @@
 
 The functional core (sparse tensors, rulebooks, steerable bases, sparse convolution, norm,
 gate, pooling, equivariance checks) is importable from here; Flax modules live in
-``ssconv_jax.nn``, data tools in ``ssconv_jax.data``, metrics in ``ssconv_jax.metrics``.
+``ssconv_jax.nn``, data tools in ``ssconv_jax.data``, metrics in ``ssconv_jax.metrics`` (instance
+level) and ``ssconv_jax.category_metrics`` (NOCS category level, tracking).
 
 Names are loaded on first use (PEP 562), so ``import ssconv_jax.data...`` and the CLI do not pay
 for importing jax and e3nn-jax until they need them.

@@ -27,6 +27,7 @@ configuration, not on the number of worker processes.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import multiprocessing
@@ -281,7 +282,7 @@ def make_scene(seed: int, split: str, index: int, config: NocsSynthConfig) -> No
 
 
 def _table_texture(scene: NocsScene, R: np.ndarray, c: np.ndarray, camera: rd.Camera,
-                   step: int = 8):
+                   step: int = 16):
     """(H, W, 3) float32 albedo of the table seen from (R, c): the colour grid bilinearly
     interpolated at the world point of each pixel (anchored to the table, not to the image).
     Evaluated every ``step`` pixels and interpolated in between (the grid is smooth)."""
@@ -450,6 +451,27 @@ def _json_safe(obj):
     return obj
 
 
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """Spawn workers with one BLAS thread each (unless the user set these variables): the
+    renderer's small matrix products gain nothing from threads, and OpenBLAS's spinning threads
+    took about 40 % more CPU time per frame on 2 cores (measured: 137 vs 82 ms)."""
+    saved = {k: os.environ.get(k) for k in _BLAS_THREADS}
+    for k in _BLAS_THREADS:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _check_count(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
@@ -491,6 +513,7 @@ def generate_nocs_dataset(
     n_test_scenes = _check_count("n_test_scenes", n_test_scenes, 0)
     frames_per_scene = _check_count("frames_per_scene", frames_per_scene, 1)
     workers = _check_count("workers", workers, 1)
+    seed = _check_count("seed", seed, 0)
     if frames_per_scene > 10000:
         raise ValueError(f"frames_per_scene: at most 10000 (4-digit frame names), got "
                          f"{frames_per_scene}")
@@ -542,7 +565,8 @@ def generate_nocs_dataset(
     else:
         # spawn, not fork: forking a process that runs jax (multithreaded) can deadlock
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with _single_threaded_blas(), ProcessPoolExecutor(max_workers=workers,
+                                                          mp_context=ctx) as pool:
             for res in pool.map(_scene_job, jobs):
                 collect(res)
     bar.close()

@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 from PIL import Image
+from test_data_synth import _tree  # relative path -> bytes of every file under a root
 
 from ssconv_jax.data import render as rd
 from ssconv_jax.data.category_meshes import CATEGORY_IDS, category_model, sample_category_model
@@ -315,15 +316,6 @@ def test_scene_layout():
     assert make_scene(2, "test", 0, cfg).objects[0].name.split("_")[1] == "test"
 
 
-def _tree(root):
-    out = {}
-    for d, _, files in os.walk(root):
-        for f in files:
-            path = os.path.join(d, f)
-            out[os.path.relpath(path, root)] = open(path, "rb").read()
-    return out
-
-
 def test_deterministic(tmp_path):
     kw = dict(n_train_scenes=1, n_test_scenes=1, frames_per_scene=2, image_size=(96, 72),
               progress=False)
@@ -357,6 +349,7 @@ def test_bad_arguments(tmp_path):
                        (dict(n_test_scenes=1.5), "n_test_scenes"),
                        (dict(frames_per_scene=0), "frames_per_scene"),
                        (dict(workers=0), "workers"),
+                       (dict(seed=-1), "seed"),
                        (dict(config={"n_objects": (3, 6)}), "config"),
                        (dict(config=NocsSynthConfig(n_objects=(0, 3))), "n_objects"),
                        (dict(config=NocsSynthConfig(n_objects=(4, 3))), "n_objects"),

@@ -19,9 +19,9 @@ NOCS-normalised. ``handle_visible`` of a mug is True when its handle covers at l
 
 Train and test scenes draw their models from disjoint pools of instances (``<class>_train_<k>``
 and ``<class>_test_<k>``, written to ``obj_models/real_{train,test}/``), like REAL275's held-out
-shapes. Randomness: a scene's layout, models, lighting and camera path come from
-``SeedSequence([seed, split, scene])``, each frame's sensor noise from
-``SeedSequence([seed, split, scene, frame])``, so the files depend only on the seed and the
+shapes. Randomness: a scene's layout, models, lighting and camera path come from one
+``SeedSequence`` of (seed, split, scene), each frame's sensor noise from one of (seed, split,
+scene, frame) (distinct stream tags), so the files depend only on the seed and the
 configuration, not on the number of worker processes.
 """
 
@@ -52,6 +52,9 @@ from ssconv_jax.data.poses import look_at_rotation, rotation_z
 from ssconv_jax.data.synth import SPLITS, _lerp_weights, _primitive, _save_png, _write_json
 
 _SPLIT_CODE = {"train": 0, "test": 1}
+# stream tags right after the seed: SeedSequence ignores trailing zero words, so [s, 0, i] and
+# [s, 0, i, 0] would be the same stream without them
+_SCENE_STREAM, _FRAME_STREAM = 0x5CE4E, 0xF4A3E
 _UP = np.array([0.0, 1.0, 0.0])
 
 
@@ -238,8 +241,8 @@ def make_scene(seed: int, split: str, index: int, config: NocsSynthConfig) -> No
     """The deterministic scene ``index`` of ``split`` for ``seed``."""
     if split not in _SPLIT_CODE:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _SPLIT_CODE[split],
-                                                        int(index)]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _SCENE_STREAM,
+                                                        _SPLIT_CODE[split], int(index)]))
     n_models = config.train_models if split == "train" else config.test_models
     n = int(rng.integers(config.n_objects[0], config.n_objects[1] + 1))
     classes = rng.permutation(np.asarray(CATEGORY_IDS))[:n]
@@ -382,8 +385,9 @@ def render_nocs_frame(scene: NocsScene, frame: int, camera: rd.Camera, rng: np.r
 
 def frame_rng(seed: int, split: str, scene: int, frame: int) -> np.random.Generator:
     """The sensor-noise generator of one frame."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), _SPLIT_CODE[split],
-                                                         int(scene), int(frame)]))
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _FRAME_STREAM,
+                                                         _SPLIT_CODE[split], int(scene),
+                                                         int(frame)]))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -83,8 +83,10 @@ def test_layout_and_summary(clean_root):
 def test_meta_gt_mask_consistent(clean_root, split):
     root, summary = clean_root
     cam = nocs_camera(*SIZE)
+    classes_seen = set()
     for prefix in _frames(root, split):
         img, meta, gt = _read(prefix)
+        classes_seen |= {m[1] for m in meta}
         assert img["color"].shape == (SIZE[1], SIZE[0], 3) and img["color"].dtype == np.uint8
         assert img["depth"].dtype == np.uint16 and img["mask"].dtype == np.uint8
         assert img["coord"].shape == (SIZE[1], SIZE[0], 3) and img["coord"].dtype == np.uint8
@@ -119,6 +121,7 @@ def test_meta_gt_mask_consistent(clean_root, split):
             ups.append(R[:, 1])
         # upright on the table: every model's y axis is the same camera-frame direction
         np.testing.assert_allclose(ups, np.broadcast_to(ups[0], np.shape(ups)), atol=1e-9)
+    assert {0, 6} <= classes_seen  # this seed's scenes hold distractors and a mug
 
 
 def _coords(img, inst_id):

@@ -36,7 +36,8 @@ from ssconv_jax.models.instance import InstancePoseConfig, _centroid
 from ssconv_jax.nn.steering import FeatureSteering
 from ssconv_jax.voxelize import point_features, voxelize
 
-__all__ = ["CategoryPoseConfig", "CategoryPoseNet", "NOCS_CLASS_IDS", "tracking_config"]
+__all__ = ["CategoryPoseConfig", "CategoryPoseNet", "NOCS_CLASS_IDS", "TrackingPoseConfig",
+           "tracking_config"]
 
 NOCS_CLASS_IDS = (1, 2, 3, 4, 5, 6)  # bottle, bowl, camera, can, laptop, mug
 
@@ -48,16 +49,45 @@ class CategoryPoseConfig(InstancePoseConfig):
     """Static configuration of a :class:`CategoryPoseNet`; all :class:`InstancePoseConfig`
     fields apply (``object_ids`` are the NOCS class ids it predicts), plus:
 
-    size_ref: reference 3D size (metres per axis); stage 1 predicts s1 = size_ref * exp(mean
-        log-vote), so an untrained net starts at a sensible box.
+    size_ref: reference 3D size: metres per axis (a float), or one (x, y, z) per class of
+        ``object_ids`` (the training pipeline sets each class's mean size); stage 1 predicts
+        s1 = size_ref[class] * exp(mean log-vote), so an untrained net starts at the class prior.
+    sigma_clip: Feature-Steering divides the points by sigma = |s1| clipped to this range times
+        |size_ref[class]|: a bad early size estimate cannot blow the normalised cloud up beyond
+        what the steering capacities were measured for.
     steer_voxel_size: level-0 voxel size of Feature-Steering's grids in units of sigma = |s1|
         (the object's box diagonal); coarser levels multiply it by their stride. The default
         covers a normalised object (diagonal 1) with the ``grid`` cells.
     """
 
     object_ids: tuple[int, ...] = NOCS_CLASS_IDS
-    size_ref: float = 0.1
+    size_ref: float | tuple = 0.1
+    sigma_clip: tuple[float, float] = (0.6, 1.6)
     steer_voxel_size: float | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if isinstance(self.size_ref, (int, float)):
+            if not self.size_ref > 0:
+                raise ValueError(f"size_ref: must be > 0, got {self.size_ref}")
+            object.__setattr__(self, "size_ref", float(self.size_ref))
+        else:
+            ref = tuple(tuple(float(x) for x in r) for r in self.size_ref)
+            if len(ref) != len(self.object_ids) or any(len(r) != 3 or min(r) <= 0 for r in ref):
+                raise ValueError(f"size_ref: expected a positive float or one positive (x, y, z) per "
+                                 f"class of object_ids {self.object_ids}, got {self.size_ref}")
+            object.__setattr__(self, "size_ref", ref)
+        lo, hi = (float(x) for x in self.sigma_clip)
+        if not 0 < lo <= 1 <= hi:
+            raise ValueError(f"sigma_clip: expected 0 < lo <= 1 <= hi, got {self.sigma_clip}")
+        object.__setattr__(self, "sigma_clip", (lo, hi))
+
+    @property
+    def size_refs(self) -> np.ndarray:
+        """(n_classes, 3) reference sizes, metres."""
+        if isinstance(self.size_ref, float):
+            return np.full((len(self.object_ids), 3), self.size_ref, np.float32)
+        return np.asarray(self.size_ref, np.float32)
 
     @property
     def steer_voxel_sizes(self) -> tuple[float, ...]:
@@ -70,17 +100,25 @@ class CategoryPoseConfig(InstancePoseConfig):
         return 0.5 * self.grid * self.steer_voxel_sizes[0]
 
 
-def tracking_config(**overrides) -> CategoryPoseConfig:
-    """Config of the one-stage tracking network: its input is already normalised by the previous
-    box (diagonal 1 -> the crop spans about +-0.65), so voxels and sizes are in those units."""
-    base = dict(two_stage=False, grid=32, voxel_size=1.5 / 32, size_ref=float(1 / np.sqrt(3)))
-    base.update(overrides)
-    return CategoryPoseConfig(**base)
+@dataclass(frozen=True)
+class TrackingPoseConfig(CategoryPoseConfig):
+    """The one-stage tracking network's config: its input is already normalised by the previous
+    box (diagonal 1; the 1.3x crop spans about +-0.65), so voxels and sizes are in those units."""
+
+    two_stage: bool = False
+    grid: int = 32
+    voxel_size: float = 1.5 / 32
+    size_ref: float = float(1 / np.sqrt(3))
+
+
+def tracking_config(**overrides) -> TrackingPoseConfig:
+    """:class:`TrackingPoseConfig` with ``overrides``."""
+    return TrackingPoseConfig(**overrides)
 
 
 def _size_nocs(scalars, valid, size_ref):
-    """Per-point scalars (B, N, 6) -> size (B, 3) = size_ref * exp(masked mean of the first 3)
-    and NOCS (B, N, 3) = the last 3."""
+    """Per-point scalars (B, N, 6) -> size (B, 3) = size_ref (B, 3) * exp(masked mean of the
+    first 3) and NOCS (B, N, 3) = the last 3."""
     w = valid.astype(scalars.dtype)[..., None]
     mean = jnp.sum(scalars[..., :3] * w, axis=1) / jnp.maximum(jnp.sum(w, axis=1), 1.0)
     return size_ref * jnp.exp(jnp.clip(mean, -5.0, 5.0)), scalars[..., 3:]
@@ -122,7 +160,8 @@ class CategoryPoseNet(nn.Module):
         votes, scalars = head_cls(cat_irreps, n_cls, n_scalars=_N_SCALARS, name="head1", **head_kw)(
             jnp.concatenate(level_feats, -1), rel, class_index, valid)
         R1, t1 = pose_from_votes(votes, rel, center, valid, cfg.scale)
-        s1, nocs1 = _size_nocs(scalars, valid, cfg.size_ref)
+        ref = jnp.asarray(cfg.size_refs)[class_index]  # (B, 3)
+        s1, nocs1 = _size_nocs(scalars, valid, ref)
         overflow = vg.st.overflow | jnp.any(jnp.stack([x.overflow for x in levels]), axis=0)
         dropped = vg.n_dropped
         R, t, s, nocs = R1, t1, s1, nocs1
@@ -137,7 +176,9 @@ class CategoryPoseNet(nn.Module):
             unit = float(1 / np.sqrt(3))  # a normalised box (diagonal 1) is the stage-2 prior
             for _ in range(passes):
                 R, t, s = (jax.lax.stop_gradient(x) for x in (R, t, s))
-                sigma = jnp.linalg.norm(s, axis=-1)[:, None]  # (B, 1)
+                ref_norm = jnp.linalg.norm(ref, axis=-1)
+                sigma = jnp.clip(jnp.linalg.norm(s, axis=-1), cfg.sigma_clip[0] * ref_norm,
+                                 cfg.sigma_clip[1] * ref_norm)[:, None]  # (B, 1)
                 q, f2, ovf, drp = steering(level_feats, points / sigma[:, None], valid, R,
                                            t / sigma, train=train)
                 cq = _centroid(q, valid)

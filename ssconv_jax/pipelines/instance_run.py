@@ -18,11 +18,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from ssconv_jax.models.instance import InstancePoseConfig
+from ssconv_jax.pipelines.run_config import RunConfigMixin, apply_overrides
 from ssconv_jax.train import TrainConfig
 
 __all__ = ["InstanceRunConfig", "PRESETS", "evaluate_instance", "load_instance_model",
@@ -32,7 +33,7 @@ RESULTS_FILE = "results.json"
 
 
 @dataclass
-class InstanceRunConfig:
+class InstanceRunConfig(RunConfigMixin):
     """Everything a training run needs (saved as ``config.json`` in the run folder).
 
     Attributes:
@@ -67,58 +68,8 @@ class InstanceRunConfig:
     val_fraction: float = 0.1
     eval_samples: int = 128
 
-    def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["model"] = self.model.to_dict()
-        d["train"] = self.train.to_dict()
-        d["objects"] = None if self.objects is None else list(self.objects)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "InstanceRunConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"InstanceRunConfig: unknown keys {unknown}; known: {sorted(names)}")
-        d = dict(d)
-        if isinstance(d.get("model"), dict):
-            d["model"] = InstancePoseConfig.from_dict(d["model"])
-        if isinstance(d.get("train"), dict):
-            d["train"] = TrainConfig.from_dict(d["train"])
-        if d.get("objects") is not None:
-            d["objects"] = tuple(int(o) for o in d["objects"])
-        return cls(**d)
-
-    @classmethod
-    def load(cls, path) -> "InstanceRunConfig":
-        """From a YAML or JSON file."""
-        import yaml
-
-        with open(path) as f:
-            data = yaml.safe_load(f) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of config keys")
-        return cls.from_dict(data)
-
-
-def apply_overrides(config: InstanceRunConfig, overrides) -> InstanceRunConfig:
-    """``["train.steps=100", "model.head=mlp", ...]`` applied to a config (values parsed as YAML)."""
-    import yaml
-
-    d = config.to_dict()
-    for item in overrides or ():
-        if "=" not in item:
-            raise ValueError(f"--set: expected key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        node, parts = d, key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
-                raise ValueError(f"--set: unknown section {p!r} in {key!r}")
-            node = node[p]
-        if parts[-1] not in node:
-            raise ValueError(f"--set: unknown key {key!r}")
-        node[parts[-1]] = yaml.safe_load(value)
-    return InstanceRunConfig.from_dict(d)
+    model_class: ClassVar[type] = InstancePoseConfig
+    int_tuple_fields: ClassVar[tuple[str, ...]] = ("objects",)
 
 
 # ----------------------------------------------------------------------------- presets
@@ -260,22 +211,10 @@ def load_instance_model(run_dir, which: str = "best"):
     """(net, variables, InstanceRunConfig) of a run folder; ``which`` = "best" (falls back to
     the latest checkpoint when the run has no best/) or "latest"."""
     from ssconv_jax.models.instance import InstancePoseNet
-    from ssconv_jax.train import BEST_DIR, CHECKPOINT_DIR, latest_step, load_run_config, restore_checkpoint
+    from ssconv_jax.pipelines.run_config import restore_run
 
-    run_dir = Path(run_dir)
-    if not (run_dir / "config.json").exists():
-        raise FileNotFoundError(f"checkpoint: {run_dir} is not a run folder (no config.json)")
-    _, meta = load_run_config(run_dir)
-    if meta.get("task") != "instance":
-        raise ValueError(f"checkpoint: {run_dir} holds a {meta.get('task')!r} run, not 'instance'")
+    meta, variables = restore_run(run_dir, "instance", which)
     config = InstanceRunConfig.from_dict(meta["run"])
-    where = run_dir / BEST_DIR
-    if which == "latest" or not where.exists() or latest_step(where) is None:
-        where = run_dir / CHECKPOINT_DIR
-    if latest_step(where) is None:
-        raise FileNotFoundError(f"checkpoint: no checkpoint under {run_dir}")
-    ckpt = restore_checkpoint(where)
-    variables = {"params": ckpt["params"], "batch_stats": ckpt["batch_stats"]}
     return InstancePoseNet(config.model), variables, config
 
 

@@ -20,6 +20,7 @@ from ssconv_jax.data.nocs_synth import (
     NocsSynthConfig,
     SceneObject,
     _geometry,
+    _single_threaded_blas,
     frame_rng,
     generate_nocs_dataset,
     make_scene,
@@ -344,6 +345,15 @@ def test_workers_do_not_change_results(tmp_path):
     a, b = _tree(tmp_path / "a"), _tree(tmp_path / "b")
     a.pop("synth_info.json"), b.pop("synth_info.json")
     assert a == b
+
+
+def test_single_threaded_blas_env_is_restored(monkeypatch):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    with _single_threaded_blas():
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
+        assert os.environ["OMP_NUM_THREADS"] == "3"  # the user's choice is kept
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
 
 
 def test_bad_arguments(tmp_path):

@@ -113,10 +113,14 @@ def _rot(axis, degrees: float) -> np.ndarray:
 
 
 def box(extents, at=(0.0, 0.0, 0.0), rot=None):
+    """Box primitive of ``extents`` (3,) centred at the origin,
+    rotated by ``rot`` (3, 3), moved to ``at`` (metres): (vertices (V, 3), faces (F, 3))."""
     return _place(trimesh.creation.box(extents=extents), rot, at)
 
 
 def cylinder(radius, height, at=(0.0, 0.0, 0.0), rot=None, sections=24):
+    """Cylinder primitive along z (centred),
+    rotated by ``rot`` (3, 3), moved to ``at`` (metres): (vertices (V, 3), faces (F, 3))."""
     mesh = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
     return _place(mesh, rot, at)
 
@@ -136,6 +140,8 @@ def prism(polygon, height, at=(0.0, 0.0, 0.0), rot=None):
 
 
 def torus(major, minor, at=(0.0, 0.0, 0.0), rot=None):
+    """Torus primitive about z (major and minor radii),
+    rotated by ``rot`` (3, 3), moved to ``at`` (metres): (vertices (V, 3), faces (F, 3))."""
     mesh = trimesh.creation.torus(
         major_radius=major, minor_radius=minor, major_sections=24, minor_sections=10
     )
@@ -143,12 +149,16 @@ def torus(major, minor, at=(0.0, 0.0, 0.0), rot=None):
 
 
 def ellipsoid(radii, at=(0.0, 0.0, 0.0), rot=None):
+    """Ellipsoid primitive with semi-axes ``radii`` (3,),
+    rotated by ``rot`` (3, 3), moved to ``at`` (metres): (vertices (V, 3), faces (F, 3))."""
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
     mesh.vertices = mesh.vertices * np.asarray(radii, dtype=np.float64)
     return _place(mesh, rot, at)
 
 
 def cone(radius, height, at=(0.0, 0.0, 0.0), rot=None, sections=24):
+    """Cone primitive along z (base at z = 0),
+    rotated by ``rot`` (3, 3), moved to ``at`` (metres): (vertices (V, 3), faces (F, 3))."""
     return _place(trimesh.creation.cone(radius=radius, height=height, sections=sections), rot, at)
 
 

@@ -253,7 +253,7 @@ def evaluate_category(run_dir, dataset=None, subset: str | None = None, n_iter: 
     timed = max(len(samples) - batch_size, 1)
     summary = {"n_images": len(results), "n_instances": len(samples),
                "instances_per_second": timed / max(seconds, 1e-9),
-               "metrics": ev.to_json(), "legacy_iou_metrics": legacy.to_json()}
+               "metrics": ev.to_dict(), "legacy_iou_metrics": legacy.to_dict()}
     with open(out_dir / "results.json", "w") as f:
         json.dump(summary, f, indent=2, default=_json_default)
     if hasattr(ev, "plot"):
@@ -343,7 +343,7 @@ def evaluate_tracking(run_dir, dataset=None, subset: str | None = None, out_dir=
     out_dir = Path(out_dir or run_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {"fps": res["fps"], "objects_per_second": res["objects_per_second"],
-               "frames": res["frames"], "tracks": len(tracks), "metrics": metrics.to_json()}
+               "frames": res["frames"], "tracks": len(tracks), "metrics": metrics.to_dict()}
     with open(out_dir / "tracking_results.json", "w") as f:
         json.dump(summary, f, indent=2, default=_json_default)
     return {"metrics": metrics, "table": metrics.table(), "summary": summary}

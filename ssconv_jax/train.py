@@ -52,7 +52,7 @@ import optax
 import orbax.checkpoint as ocp
 from flax import struct
 
-from ssconv_jax.parallel import make_mesh, replicate, replicated_sharding, shard_batch
+from ssconv_jax.parallel import make_mesh, mesh_size, replicate, replicated_sharding, shard_batch
 
 Batch = Mapping[str, np.ndarray]
 BatchFn = Callable[[int], Batch]
@@ -470,6 +470,10 @@ class Trainer:
         self.tx = make_optimizer(config)
         self.trace_count = 0
         self.mesh = make_mesh(config.devices)
+        n = mesh_size(self.mesh)
+        if config.batch_size % n:  # fail before any data is loaded (shard_batch checks each batch)
+            raise ValueError(f"TrainConfig.batch_size: {config.batch_size} is not divisible by the {n} "
+                             f"devices of the data-parallel mesh (TrainConfig.devices={config.devices})")
         self.replicated = replicated_sharding(self.mesh)
         self._step = jax.jit(self._step_impl, donate_argnums=0, out_shardings=self.replicated)
 
@@ -533,6 +537,7 @@ class _Run:
         self.best_value = self.best_step = None
         self.last_saved = -1
         self.time_offset = 0.0
+        self.writer = True
 
     # -- setup -----------------------------------------------------------------------------
 
@@ -557,7 +562,11 @@ class _Run:
             if changed and latest is not None:
                 warnings.warn(f"resuming {out} with changed settings {changed}: the run will not "
                               "match an uninterrupted one", stacklevel=4)
-        save_run_config(out, cfg, meta)
+        # multi-host: every process saves checkpoints (orbax coordinates them); only process 0
+        # writes the plain files, so processes sharing out_dir do not interleave lines
+        self.writer = jax.process_index() == 0
+        if self.writer:
+            save_run_config(out, cfg, meta)
         state = start_state
         if latest is not None:
             skeleton = _abstract(start_state, self.trainer.replicated)  # straight onto the mesh
@@ -574,8 +583,9 @@ class _Run:
             self.best_step = self.best_mngr.best_step()
             if self.best_step is not None:
                 self.best_value = float(self.best_mngr.metrics(self.best_step)[name])
-        self.time_offset = _truncate_log(out / LOG_FILE, restored)
-        self.log_file = open(out / LOG_FILE, "a")  # noqa: SIM115 - closed in _close
+        if self.writer:
+            self.time_offset = _truncate_log(out / LOG_FILE, restored)
+            self.log_file = open(out / LOG_FILE, "a")  # noqa: SIM115 - closed in _close
         return state
 
     @property
@@ -701,14 +711,14 @@ class _Run:
         paths = {}
         if self.out is not None:
             log = self.out / LOG_FILE
-            if last_loss is None:  # nothing ran in this call: report the log's last loss
+            if last_loss is None and log.exists():  # nothing ran in this call: the log's last loss
                 losses = [r["loss"] for r in read_log(log) if "loss" in r]
                 last_loss = losses[-1] if losses else None
             paths = {"out_dir": str(self.out), "checkpoints": str(self.out / CHECKPOINT_DIR),
                      "log": str(log), "config": str(self.out / CONFIG_FILE)}
             if self.best_step is not None:
                 paths["best"] = str(self.out / BEST_DIR)
-            if log.exists() and log.stat().st_size > 0:
+            if self.writer and log.exists() and log.stat().st_size > 0:
                 paths["plot"] = str(plot_log(log, self.out / PLOT_FILE))
         return {"steps": step, "steps_this_call": steps_done, "completed": step >= self.cfg.steps,
                 "seconds": seconds, "final_loss": last_loss, "last_eval": last_eval,

@@ -75,21 +75,26 @@ def _run(devices: int) -> dict:
     }
 
 
-def _divisibility_error() -> str:
+def _divisibility_errors() -> list[str]:
     from ssconv_jax.parallel import make_mesh, shard_batch
+    from ssconv_jax.train import TrainConfig, Trainer
 
-    try:
-        shard_batch({"x": np.zeros((3, 2))}, make_mesh(2))
-    except ValueError as e:
-        return str(e)
-    return ""
+    errors = []
+    for attempt in (lambda: shard_batch({"x": np.zeros((3, 2))}, make_mesh(2)),
+                    lambda: Trainer(None, TrainConfig(batch_size=3, devices=2, out_dir=None))):
+        try:
+            attempt()
+            errors.append("")
+        except ValueError as e:
+            errors.append(str(e))
+    return errors
 
 
 def main(out_path: str):
     import jax
 
     result = {"n_devices": jax.device_count(), "one": _run(1), "two": _run(2),
-              "divisibility_error": _divisibility_error()}
+              "divisibility_errors": _divisibility_errors()}
     Path(out_path).write_text(json.dumps(result))
 
 
@@ -126,7 +131,9 @@ def test_same_losses_and_parameters_on_one_and_two_devices(runs):
 
 
 def test_batch_not_divisible_by_devices_is_a_clear_error(runs):
-    assert "not divisible by the 2 devices" in runs["divisibility_error"]
+    batch_error, config_error = runs["divisibility_errors"]
+    assert "not divisible by the 2 devices" in batch_error and "batch['x']" in batch_error
+    assert "TrainConfig.batch_size: 3 is not divisible by the 2" in config_error
 
 
 def test_device_count_checks_and_cli_override():

@@ -1,0 +1,172 @@
+"""Generate docs/api.md from the docstrings of the public API.
+
+    python3 docs/gen_api.py          # rewrite docs/api.md
+    python3 docs/gen_api.py --check  # exit 1 if docs/api.md is out of date
+
+Public names: ``ssconv_jax``'s lazy exports (``_EXPORTS``), and for each module in ``MODULES``
+its ``__all__`` or, without one, the functions and classes it defines whose names do not start
+with ``_``. ``tests/test_docs.py`` checks that api.md is current and every name has a docstring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import inspect
+import re
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+API_FILE = HERE / "api.md"
+
+#: (module, one-line description) in the order of the document. Category-level pose and tracking
+#: (models/category.py, pipelines/category*.py, data/nocs*) are in progress and not listed yet.
+MODULES = [
+    ("ssconv_jax", "the functional core: sparse tensors, rulebooks, bases, convolution, norm, "
+                   "gate, pooling, equivariance checks, pose geometry, training"),
+    ("ssconv_jax.nn", "Flax (linen) modules"),
+    ("ssconv_jax.models", "backbones, pose heads, the instance-level pose network"),
+    ("ssconv_jax.parallel", "data parallelism over devices"),
+    ("ssconv_jax.train", "the training loop, checkpoints, logs"),
+    ("ssconv_jax.evaluate", "model-agnostic pose evaluation"),
+    ("ssconv_jax.metrics", "pose metrics"),
+    ("ssconv_jax.pipelines.instance", "instance-level pose: batches, task, predictor"),
+    ("ssconv_jax.pipelines.instance_run", "instance-level pose: run configs and commands"),
+    ("ssconv_jax.data.synth", "synthetic RGB-D frames in the BOP layout"),
+    ("ssconv_jax.data.bop", "BOP dataset reader"),
+    ("ssconv_jax.data.linemod", "DenseFusion LineMOD reader"),
+    ("ssconv_jax.data.sample", "object samples and back-projection"),
+    ("ssconv_jax.data.batching", "fixed-size point sets and batches"),
+    ("ssconv_jax.data.inputs", "cloud files, RGB-D clouds, pose JSON"),
+    ("ssconv_jax.data.meshes", "the procedural object library"),
+]
+
+
+def public_names(module_name: str) -> list[str]:
+    """The documented names of one module (see the module docstring)."""
+    module = importlib.import_module(module_name)
+    if module_name == "ssconv_jax":
+        return sorted(module._EXPORTS)
+    names = getattr(module, "__all__", None)
+    if names is None:
+        names = [n for n, v in vars(module).items()
+                 if not n.startswith("_") and (inspect.isfunction(v) or inspect.isclass(v))
+                 and getattr(v, "__module__", None) == module_name]
+    return sorted(names)
+
+
+def _clean(text: str) -> str:
+    return re.sub(r" at 0x[0-9a-f]+", "", text)  # reprs of default objects carry addresses
+
+
+def signature(obj) -> str:
+    """``(args) -> ret`` of a function or class; Flax modules without ``parent`` / ``name``."""
+    if not callable(obj):
+        return ""
+    try:
+        sig = inspect.signature(obj)
+    except (TypeError, ValueError):
+        return ""
+    if inspect.isclass(obj):
+        params = [p for n, p in sig.parameters.items() if n not in ("parent", "name")]
+        sig = sig.replace(parameters=params, return_annotation=inspect.Signature.empty)
+    return _clean(str(sig))
+
+
+def kind(obj) -> str:
+    if inspect.isclass(obj):
+        if issubclass(obj, BaseException):
+            return "exception"
+        return "dataclass" if dataclasses.is_dataclass(obj) else "class"
+    if callable(obj):
+        return "function"
+    return "constant"
+
+
+def docstring(obj) -> str | None:
+    """The object's own docstring (a constant's is its type's, which is not its own: None)."""
+    if not (inspect.isclass(obj) or inspect.isroutine(obj) or callable(obj)):
+        return None
+    doc = inspect.getdoc(obj)
+    if inspect.isclass(obj) and doc is not None and dataclasses.is_dataclass(obj):
+        if doc.startswith(obj.__name__ + "("):  # the auto-generated dataclass docstring
+            return None
+    return doc
+
+
+def entry(module_name: str, name: str) -> tuple[str, str | None]:
+    obj = getattr(importlib.import_module(module_name), name)
+    where = getattr(obj, "__module__", module_name) if inspect.isclass(obj) or callable(obj) else module_name
+    head = f"### `{name}{signature(obj)}`\n\n*{kind(obj)}*" + (
+        f", defined in `{where}`" if where != module_name else "")
+    if kind(obj) == "constant":
+        value = _clean(repr(obj))
+        summary = value if len(value) <= 300 else f"{type(obj).__name__} with {len(obj)} entries: " + \
+            ", ".join(map(repr, list(obj)[:12]))
+        return head + f"\n\n```text\n{summary}\n```\n", "constant"
+    doc = docstring(obj)
+    body = f"\n\n```text\n{doc}\n```\n" if doc else "\n\n(no docstring)\n"
+    return head + body, doc
+
+
+def render() -> str:
+    out = ["# API reference", "",
+           "Generated from the docstrings by `python3 docs/gen_api.py` (do not edit by hand; "
+           "`tests/test_docs.py` checks that it is current). Shapes use the docstrings' "
+           "conventions: `(B, N, 3)` etc., metres, OpenCV camera frame (see "
+           "[conventions](conventions.md)).", "", "Modules:", ""]
+    for module_name, what in MODULES:
+        anchor = module_name.replace(".", "")
+        out.append(f"- [`{module_name}`](#{anchor}): {what}")
+    out.append("")
+    top = importlib.import_module("ssconv_jax")
+    for module_name, what in MODULES:
+        out += [f"## {module_name}", "", f"{what[0].upper()}{what[1:]}.", ""]
+        names = public_names(module_name)
+        if module_name != "ssconv_jax":  # document each object once: at the top level if exported
+            module = importlib.import_module(module_name)
+            shared = [n for n in names if n in top._EXPORTS and getattr(top, n) is getattr(module, n)]
+            names = [n for n in names if n not in shared]
+            if shared:
+                out += ["Also here, documented under [`ssconv_jax`](#ssconv_jax): "
+                        + ", ".join(f"`{n}`" for n in shared) + ".", ""]
+        for name in names:
+            text, _ = entry(module_name, name)
+            out += [text]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def missing_docstrings() -> list[str]:
+    """``module.name`` of every documented function or class without a docstring."""
+    missing = []
+    for module_name, _ in MODULES:
+        for name in public_names(module_name):
+            _, doc = entry(module_name, name)
+            if not doc:
+                missing.append(f"{module_name}.{name}")
+    return missing
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="only compare with docs/api.md")
+    args = parser.parse_args(argv)
+    text = render()
+    if args.check:
+        if not API_FILE.exists() or API_FILE.read_text() != text:
+            print("docs/api.md is out of date: run python3 docs/gen_api.py")
+            return 1
+        return 0
+    API_FILE.write_text(text)
+    print(f"wrote {API_FILE}")
+    missing = missing_docstrings()
+    if missing:
+        print("no docstring:", ", ".join(missing))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(HERE.parent))
+    sys.exit(main())

@@ -90,11 +90,33 @@ def _divisibility_errors() -> list[str]:
     return errors
 
 
+def _resume_on_two_devices(tmp: Path) -> dict:
+    """Interrupted + resumed on 2 devices (checkpoint restored onto the mesh) vs uninterrupted."""
+    import jax
+
+    from ssconv_jax.train import TrainConfig, train
+    from tests.test_train import TASK
+    from tests.test_train import batch_fn as regression_batches
+
+    def cfg(out):
+        return TrainConfig(steps=6, batch_size=16, out_dir=str(tmp / out), progress=False, devices=2,
+                           checkpoint_every=3)
+
+    full, _ = train(TASK, cfg("full"), regression_batches)
+    train(TASK, cfg("split"), regression_batches, stop_after=3)
+    resumed, summary = train(TASK, cfg("split"), regression_batches)
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True))
+    return {"steps_this_call": summary["steps_this_call"], "max_param_diff": diff,
+            "resumed_devices": len(jax.tree.leaves(resumed.params)[0].sharding.device_set)}
+
+
 def main(out_path: str):
     import jax
 
     result = {"n_devices": jax.device_count(), "one": _run(1), "two": _run(2),
-              "divisibility_errors": _divisibility_errors()}
+              "divisibility_errors": _divisibility_errors(),
+              "resume": _resume_on_two_devices(Path(out_path).parent)}
     Path(out_path).write_text(json.dumps(result))
 
 
@@ -151,6 +173,12 @@ def test_device_count_checks_and_cli_override():
     assert run.train.devices == 2
     assert InstanceRunConfig.from_dict(run.to_dict()).train.devices == 2
     assert TrainConfig.from_dict({"devices": "2"}).devices == 2
+
+
+def test_resume_on_two_devices_matches_uninterrupted(runs):
+    r = runs["resume"]
+    assert r["steps_this_call"] == 3 and r["resumed_devices"] == 2
+    assert r["max_param_diff"] <= 1e-6
 
 
 if __name__ == "__main__":

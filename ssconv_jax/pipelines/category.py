@@ -359,8 +359,8 @@ def category_capacities(config: CategoryPoseConfig, samples, margin: float = 1.2
     index = {c: i for i, c in enumerate(config.object_ids)}
     normed = [SimpleNamespace(points=s.points / (config.sigma_clip[0] * refs[index[s.class_id]]))
               for s in samples]
-    st = measure_capacities(normed, config.n_points, config.steer_voxel_sizes[0], config.grid,
-                            strides, margin=margin)
+    v0 = config.steer_voxel_sizes[0] / strides[0]  # measure_capacities applies the strides
+    st = measure_capacities(normed, config.n_points, v0, config.grid, strides, margin=margin)
     vol = [s[0] ** 3 for s in config.level_shapes]
     return dataclasses.replace(
         config,

@@ -22,7 +22,8 @@ HERE = Path(__file__).resolve().parent
 API_FILE = HERE / "api.md"
 
 #: (module, one-line description) in the order of the document. Category-level pose and tracking
-#: (models/category.py, pipelines/category*.py, data/nocs*) are in progress and not listed yet.
+#: (models/category.py, pipelines/category*.py, data/nocs*) are in progress: their modules are not
+#: listed yet (the names that ``ssconv_jax.models`` exports appear under it).
 MODULES = [
     ("ssconv_jax", "the functional core: sparse tensors, rulebooks, bases, convolution, norm, "
                    "gate, pooling, equivariance checks, pose geometry, training"),

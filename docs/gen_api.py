@@ -58,6 +58,16 @@ def public_names(module_name: str) -> list[str]:
     return sorted(names)
 
 
+def resolve(module_name: str, name: str):
+    """The object a public name stands for. Top-level exports are looked up in their defining
+    module: ``ssconv_jax.voxelize`` is also a submodule, which shadows the lazily exported
+    function of that name once ``import ssconv_jax.voxelize`` has run."""
+    if module_name == "ssconv_jax":
+        top = importlib.import_module("ssconv_jax")
+        return getattr(importlib.import_module(f"ssconv_jax.{top._EXPORTS[name]}"), name)
+    return getattr(importlib.import_module(module_name), name)
+
+
 def _clean(text: str) -> str:
     return re.sub(r" at 0x[0-9a-f]+", "", text)  # reprs of default objects carry addresses
 
@@ -98,7 +108,7 @@ def docstring(obj) -> str | None:
 
 
 def entry(module_name: str, name: str) -> tuple[str, str | None]:
-    obj = getattr(importlib.import_module(module_name), name)
+    obj = resolve(module_name, name)
     where = getattr(obj, "__module__", module_name) if inspect.isclass(obj) or callable(obj) else module_name
     head = f"### `{name}{signature(obj)}`\n\n*{kind(obj)}*" + (
         f", defined in `{where}`" if where != module_name else "")
@@ -127,8 +137,8 @@ def render() -> str:
         out += [f"## {module_name}", "", f"{what[0].upper()}{what[1:]}.", ""]
         names = public_names(module_name)
         if module_name != "ssconv_jax":  # document each object once: at the top level if exported
-            module = importlib.import_module(module_name)
-            shared = [n for n in names if n in top._EXPORTS and getattr(top, n) is getattr(module, n)]
+            shared = [n for n in names
+                      if n in top._EXPORTS and resolve("ssconv_jax", n) is resolve(module_name, n)]
             names = [n for n in names if n not in shared]
             if shared:
                 out += ["Also here, documented under [`ssconv_jax`](#ssconv_jax): "

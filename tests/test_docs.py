@@ -27,6 +27,7 @@ def _gen_api():
 
 def test_api_reference_is_current():
     expected = _gen_api().render()
+    assert str(ROOT) not in expected  # nothing machine-specific (module reprs carry paths)
     assert (DOCS / "api.md").read_text() == expected, "docs/api.md is stale: run python3 docs/gen_api.py"
 
 

@@ -62,7 +62,7 @@ class CategoryPoseConfig(InstancePoseConfig):
 
     object_ids: tuple[int, ...] = NOCS_CLASS_IDS
     size_ref: float | tuple = 0.1
-    sigma_clip: tuple[float, float] = (0.6, 1.6)
+    sigma_clip: tuple[float, float] = (0.75, 1.33)
     steer_voxel_size: float | None = None
 
     def __post_init__(self):

@@ -344,9 +344,10 @@ def category_capacities(config: CategoryPoseConfig, samples, margin: float = 1.2
     """``config`` with capacities measured on ``samples`` where it leaves them None.
 
     The backbone levels are measured on the metric clouds. Feature-Steering re-voxelises the
-    cloud divided by the predicted diagonal, clipped below at ``sigma_clip[0] * |size_ref|``:
-    its levels get ``n_points`` rows (a cloud of N points never needs more) and its dilating
-    convs are measured on clouds divided by that lower bound (the largest they can become).
+    cloud divided by the predicted diagonal, clipped below at ``sigma_clip[0] * |size_ref|``
+    (in the synthetic data the true diagonals lie within 0.70-1.25 x the class means): its levels
+    and dilating convs are measured on clouds divided by that lower bound, the largest they can
+    become.
     """
     from types import SimpleNamespace
 
@@ -361,12 +362,11 @@ def category_capacities(config: CategoryPoseConfig, samples, margin: float = 1.2
               for s in samples]
     v0 = config.steer_voxel_sizes[0] / strides[0]  # measure_capacities applies the strides
     st = measure_capacities(normed, config.n_points, v0, config.grid, strides, margin=margin)
-    vol = [s[0] ** 3 for s in config.level_shapes]
     return dataclasses.replace(
         config,
         input_capacity=config.input_capacity or cap["input"],
         level_capacities=config.level_capacities or cap["levels"],
-        steer_capacities=config.steer_capacities or tuple(min(config.n_points, v) for v in vol),
+        steer_capacities=config.steer_capacities or st["steer"],
         dilate_capacities=config.dilate_capacities or st["dilate"],
     )
 

@@ -26,6 +26,7 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 
@@ -42,11 +43,11 @@ ORDER = ("ss", "sp", "st", "dense")  # sparse first (GPU peak memory is cumulati
 
 MODES = {
     # CPU: the demo preset's data and grid (PRESETS["cpu"]), a budget the dense variants can
-    # afford on 2 shared cores (an ST-Conv step at batch 8 took 5-14 s there, against ~0.1 s for
-    # SS-Conv): 384 samples, under one epoch. The dense cost grows as grid^3: 64^3 is 8x more.
+    # afford on 2 shared cores (an ST-Conv step at batch 8 took 6-20 s there, against ~0.6 s for
+    # SS-Conv): 256 samples, half an epoch. The dense cost grows as grid^3: 64^3 is 8x more.
     "quick": dict(synth=dict(objects=(2, 4, 8, 11), n_train=120, n_test=30),
                   model=dict(n_points=256, grid=32, voxel_size=0.01),
-                  train=dict(steps=48, batch_size=8, lr=0.01, decay_steps=24)),
+                  train=dict(steps=64, batch_size=4, lr=0.01, decay_steps=32)),
     "full": dict(synth=dict(objects=(2, 4, 8, 11), n_train=250, n_test=40),
                  model=dict(n_points=1024, grid=64, voxel_size=0.005),
                  train=dict(steps=3000, batch_size=32, lr=0.01, decay_steps=1000)),
@@ -72,7 +73,12 @@ def _step_time(rows) -> float | None:
 
 def memory_bytes(fn, *args) -> dict:
     """XLA's memory analysis of the compiled ``fn(*args)`` (bytes)."""
-    ma = fn.lower(*args).compile().memory_analysis()
+    return memory_of(fn.lower(*args).compile())
+
+
+def memory_of(compiled) -> dict:
+    """XLA's memory analysis of a compiled executable (bytes)."""
+    ma = compiled.memory_analysis()
     out = {k: int(getattr(ma, f"{k}_size_in_bytes", 0) or 0) for k in ("temp", "argument", "output")}
     out["total"] = out["temp"] + out["argument"] + out["output"]
     return out
@@ -159,6 +165,7 @@ def main() -> None:
     for v in variants:
         t0 = time.time()
         run_dir = os.path.join(args.work, f"run_{mode_name}_{v}")
+        shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run each time (our own work folder)
         cfg = run_config(v, mode, data, steps, batch)
         out = train_instance(cfg, run_dir, resume=False, progress=False, samples=train_s)
         summ = out["summary"]

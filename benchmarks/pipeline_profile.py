@@ -1,0 +1,252 @@
+"""Issue 6 profile: where the time of the instance pipeline goes (inference and a training step).
+
+The network is the demo's (PRESETS["cpu"]: Plain12, 256 points, 32^3 grid of 1 cm, MLP head,
+two stages, steering of levels 0 and 1; ``--full``: the GPU preset's 1024 points on 64^3) with
+capacities measured on the synthetic LineMOD-style clouds (plain12_table.py's data). Every
+component is its own jitted function at the real shapes, fed with the real intermediate values
+of one eval forward (collected block by block), and timed as the median of ``--repeats`` calls
+after a compiling warm-up:
+
+  voxelise | rulebooks (submanifold per level + pooling) | kernels (basis x weights, all layers) |
+  convolutions (all blocks) | norm + gate | pooling | Tensor-to-Point | head 1 |
+  Feature-Steering (rotate, re-voxelise, its rulebooks, convs, interpolation) | head 2
+
+and, as wholes: the eval forward, the train-mode forward + loss, value_and_grad, and the full
+train step (Trainer.step: + Adam). Sum of the parts vs the whole forward shows what fusion
+across components saves; grad - forward is the backward pass. No jax.profiler involved.
+
+    python3 benchmarks/pipeline_profile.py            # CPU preset, ~5 min
+    python3 benchmarks/pipeline_profile.py --full     # GPU preset
+
+Writes ``benchmarks/results/pipeline_profile{,_full}.json`` and ``.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from plain12_table import MODES, RESULTS, ensure_data, log  # noqa: E402
+
+
+def timeit(fn, *args, repeats: int = 5) -> dict:
+    """Median seconds of ``fn(*args)`` (a jitted function) after a compiling warm-up."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return {"median_s": float(np.median(ts)), "first_s": first, "times": ts}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--full", action="store_true", help="the GPU preset's sizes")
+    ap.add_argument("--batch", type=int, help="batch (default: the preset's training batch)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--dataflow", default=None, help="override the config's dataflow")
+    ap.add_argument("--work", default="/tmp/ssconv_plain12")
+    ap.add_argument("--tag", default="")
+    args = ap.parse_args()
+
+    from ssconv_jax.activation import gate, gate_irreps
+    from ssconv_jax.basis import steerable_kernel
+    from ssconv_jax.conv import apply_rulebook
+    from ssconv_jax.data.batching import collate, make_example
+    from ssconv_jax.interp import tensor_to_point
+    from ssconv_jax.models.heads import HEADS
+    from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+    from ssconv_jax.neighbors import conv_rulebook, pool_rulebook
+    from ssconv_jax.nn.steering import FeatureSteering
+    from ssconv_jax.norm import field_statistics, normalize_fields
+    from ssconv_jax.pipelines.instance import MODEL_KEYS, add_model_inputs, default_capacities, instance_task
+    from ssconv_jax.pipelines.instance_run import PRESETS, load_split
+    from ssconv_jax.pool import _pool_features
+    from ssconv_jax.train import TrainConfig, Trainer
+    from ssconv_jax.voxelize import point_features, voxelize
+
+    mode_name = "full" if args.full else "quick"
+    preset = PRESETS["gpu" if args.full else "cpu"]
+    model_kw = dict(preset["run"]["model"], **MODES[mode_name]["model"])
+    batch_size = args.batch or preset["run"]["train"]["batch_size"]
+    data = ensure_data(os.path.join(args.work, f"data_{mode_name}"), MODES[mode_name]["synth"])
+    objects = MODES[mode_name]["synth"]["objects"]
+    samples = load_split(data, "train", objects, progress=False)
+    cfg = InstancePoseConfig(object_ids=objects, **model_kw)
+    if args.dataflow:
+        cfg = dataclasses.replace(cfg, dataflow=args.dataflow)
+    cfg = default_capacities(cfg, samples)
+    rng = np.random.default_rng(0)
+    b = add_model_inputs(collate([make_example(samples[i], rng, cfg.n_points, 256)
+                                  for i in range(batch_size)]), objects)
+    inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]
+    points, rgb, valid, obj_index = inputs
+    net = InstancePoseNet(cfg)
+    variables = jax.jit(lambda k: net.init({"params": k, "dropout": k}, *inputs, train=False))(
+        jax.random.PRNGKey(0))
+    params = variables["params"]
+    res = {"benchmark": "pipeline_profile", "mode": mode_name,
+           "date": datetime.datetime.now().isoformat(timespec="seconds"),
+           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                       "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
+                       "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
+           "config": {**cfg.to_dict(), "batch": batch_size}, "inference": {}, "whole": {}}
+    log(f"pipeline_profile ({mode_name}) on {res['machine']['device']}, batch {batch_size}, "
+        f"load {os.getloadavg()[0]:.1f}; capacities {cfg.input_capacity} / {cfg.level_capacities}")
+    R = args.repeats
+    parts = res["inference"]
+
+    def record(name, fn, *a):
+        t = timeit(fn, *a, repeats=R)
+        if name in parts:
+            parts[name]["median_s"] += t["median_s"]
+            parts[name]["first_s"] += t["first_s"]
+        else:
+            parts[name] = {"median_s": t["median_s"], "first_s": t["first_s"]}
+        return fn(*a)
+
+    # ---- voxelise
+    vox = jax.jit(lambda p, c, m: jax.vmap(lambda p, f, v: voxelize(
+        p, f, v, cfg.voxel_size, (cfg.grid,) * 3, capacity=cfg.input_capacity))(p, point_features(c, m), m))
+    vg = record("voxelise", vox, points, rgb, valid)
+    # ---- backbone, component by component, on the real intermediate values
+    spec = cfg.spec
+    bparams = params["backbone"]["net"]
+    lv_caps = cfg.capacities()[0]
+    x, levels, n = vg.st, [], len(spec.stages)
+    rb_fn = jax.jit(lambda st: conv_rulebook(st, 3, "submanifold"))
+    for s, stage in enumerate(spec.stage_irreps()):
+        rb = record("rulebooks", rb_fn, x)
+        for bi, irr in enumerate(stage):
+            p = bparams[f"stage{s}_block{bi}"]
+            irr_in, irr_c = x.irreps, gate_irreps(irr)
+            kfn = jax.jit(lambda w, a=irr_in, c=irr_c: steerable_kernel(w, a, c, 3))
+            kern = record("kernels", kfn, p["conv"]["weights"])
+            cfn = jax.jit(lambda f, rb, k: apply_rulebook(f, rb, k, cfg.dataflow))
+            y = record("convolutions", cfn, x.features, rb, kern)
+
+            def norm_gate(y, mask, scale, bias, c=irr_c, o=irr):
+                mean, msq = field_statistics(y, mask, c)
+                return gate(normalize_fields(y, mask, c, mean, msq, scale, bias), o)
+            f = record("norm + gate", jax.jit(norm_gate), y, x.mask, p["norm"]["scale"], p["norm"]["bias"])
+            x = x.with_features(f, irr)
+        if s < n - 1 or spec.pool_last:
+            prb = record("rulebooks", jax.jit(lambda st, c=lv_caps[s]: pool_rulebook(st, out_capacity=c)), x)
+            pf = record("pooling", jax.jit(lambda f, rb: _pool_features(f, rb, "window")), x.features, prb)
+            x = prb.output_tensor(pf, x.irreps)
+        levels.append(x)
+    # ---- Tensor-to-Point, heads, steering (modules applied with the network's parameters)
+    t2p = jax.jit(lambda lv, p, o, m: [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point(
+        [st], p, o, [vs], v, method=cfg.interpolation))(st, p, o, m)
+        for st, vs in zip(lv, cfg.level_voxel_sizes, strict=True)])
+    level_feats = record("tensor-to-point", t2p, levels, points, vg.origin, valid)
+    irreps = [str(lv.irreps) for lv in levels]
+    head_kw = {} if cfg.head_hidden is None else {"hidden": tuple(cfg.head_hidden)}
+    head = HEADS[cfg.head]("+".join(irreps), len(objects), **head_kw)
+    center = jnp.sum(points * valid[..., None], 1) / jnp.sum(valid, 1)[:, None]
+    rel = (points - center[:, None]) / cfg.scale
+    hfn = jax.jit(lambda hp, f, r, o, m: head.apply({"params": hp}, f, r, o, m))
+    record("head 1", hfn, params["head1"], jnp.concatenate(level_feats, -1), rel, obj_index, valid)
+    if cfg.two_stage:
+        _, st_caps, dl_caps = cfg.capacities()
+        refine = None if cfg.steer_levels is None else [k in cfg.steer_levels for k in range(n)]
+        steering = FeatureSteering(irreps, cfg.level_voxel_sizes, cfg.level_shapes, st_caps, dl_caps, refine,
+                                   cfg.dropout, cfg.dataflow, cfg.bn_momentum, cfg.interpolation)
+        out = jax.jit(lambda v, *a: net.apply(v, *a, train=False))(variables, *inputs)
+        sv = {"params": params["steering"], "batch_stats": variables["batch_stats"]["steering"]}
+        sfn = jax.jit(lambda v, lf, p, m, R_, t_: steering.apply(v, lf, p, m, R_, t_, train=False))
+        q, f2, _, _ = record("feature steering", sfn, sv, level_feats, points, valid, out["R1"], out["t1"])
+        cq = jnp.sum(q * valid[..., None], 1) / jnp.sum(valid, 1)[:, None]
+        record("head 2", hfn, params["head2"], f2, (q - cq[:, None]) / cfg.scale, obj_index, valid)
+    # ---- wholes
+    whole = res["whole"]
+    fwd = jax.jit(lambda v, *a: net.apply(v, *a, train=False)["R"])
+    whole["eval forward"] = timeit(fwd, variables, *inputs, repeats=R)
+    task = instance_task(net, vote_weight=1.0)
+    bj = {k: jnp.asarray(v) for k, v in b.items() if not isinstance(v, np.ndarray) or v.dtype != object}
+    key = jax.random.PRNGKey(1)
+    lfn = jax.jit(lambda p, bs, batch: task.loss(p, bs, batch, key, True)[0])
+    whole["train forward + loss"] = timeit(lfn, params, variables["batch_stats"], bj, repeats=R)
+    gfn = jax.jit(lambda p, bs, batch: jax.value_and_grad(
+        lambda p_: task.loss(p_, bs, batch, key, True), has_aux=True)(p)[1])
+    whole["value_and_grad"] = timeit(gfn, params, variables["batch_stats"], bj, repeats=R)
+    trainer = Trainer(task, TrainConfig(steps=1000, batch_size=batch_size, out_dir=None, progress=False))
+    state = trainer.init_state(bj)
+    ts = []
+    for _ in range(R + 1):
+        t0 = time.perf_counter()
+        state, m = trainer.step(state, bj)
+        jax.block_until_ready(m["loss"])
+        ts.append(time.perf_counter() - t0)
+    whole["train step"] = {"median_s": float(np.median(ts[1:])), "first_s": ts[0], "times": ts[1:],
+                           "compile_count": trainer.compile_count}
+    res["machine"]["loadavg_end"] = list(os.getloadavg())
+    total = sum(p["median_s"] for p in parts.values())
+    res["sum_of_parts_s"] = total
+    tag = ("" if mode_name == "quick" else "_full") + args.tag
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, f"pipeline_profile{tag}.json"), "w") as fh:
+        json.dump(res, fh, indent=1, default=float)
+    plot(res, os.path.join(RESULTS, f"pipeline_profile{tag}.png"))
+    log(table(res))
+
+
+def table(res: dict) -> str:
+    parts, whole = res["inference"], res["whole"]
+    total = res["sum_of_parts_s"]
+    lines = ["| inference component (separately jitted) | ms | share of the parts |", "|---|---|---|"]
+    for k, v in sorted(parts.items(), key=lambda kv: -kv[1]["median_s"]):
+        lines.append(f"| {k} | {1000 * v['median_s']:.1f} | {100 * v['median_s'] / total:.0f} % |")
+    lines.append(f"| **sum of the parts** | {1000 * total:.1f} | |")
+    lines += ["", "| whole | ms | |", "|---|---|---|"]
+    fw = whole["eval forward"]["median_s"]
+    for k, v in whole.items():
+        lines.append(f"| {k} | {1000 * v['median_s']:.1f} | {v['median_s'] / fw:.2f}x the eval forward |")
+    g, f = whole["value_and_grad"]["median_s"], whole["train forward + loss"]["median_s"]
+    lines.append(f"| backward (value_and_grad - forward) | {1000 * (g - f):.1f} | |")
+    lines.append(f"| optimiser + step overhead (step - value_and_grad) | "
+                 f"{1000 * (whole['train step']['median_s'] - g):.1f} | |")
+    return "\n".join(lines)
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    parts = sorted(res["inference"].items(), key=lambda kv: kv[1]["median_s"])
+    whole = res["whole"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 2]})
+    a.barh([k for k, _ in parts], [1000 * v["median_s"] for _, v in parts], color="tab:blue")
+    a.set_xlabel("ms (separately jitted, median)")
+    a.set_title("inference components", fontsize=9)
+    b.bar(range(len(whole)), [1000 * v["median_s"] for v in whole.values()], color="tab:orange")
+    b.set_xticks(range(len(whole)), list(whole), rotation=20, fontsize=7, ha="right")
+    b.set_ylabel("ms")
+    b.set_title("wholes", fontsize=9)
+    m = res["machine"]
+    fig.suptitle(f"pipeline profile ({res['mode']}, batch {res['config']['batch']}, {m['device']}, load "
+                 f"{m['loadavg_start'][0]:.1f}-{m['loadavg_end'][0]:.1f})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    main()

@@ -9,6 +9,10 @@ Dataflows (same result; pick with ``dataflow=``):
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
   single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
 
+- ``"auto"``: ``"table"`` on submanifold rulebooks (dense neighbourhoods) and
+  ``"gather_scatter"`` on dilating ones, whose many new sites have few inputs (measured 2-3x
+  faster there than the table, forward and backward; benchmarks/README.md, pipeline_profile).
+
 Measured choices live in ``benchmarks/conv_layer.py``.
 """
 
@@ -27,6 +31,7 @@ __all__ = ["DATAFLOWS", "apply_rulebook", "sparse_conv"]
 
 DATAFLOWS = ("gather_scatter", "segment_sum", "table")
 DEFAULT_DATAFLOW = "gather_scatter"
+AUTO_DATAFLOW = "auto"  # per rulebook: see the module docstring
 
 
 def _gather(x, idx):
@@ -98,6 +103,8 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
     ``kernel`` is (W, C_in, C_out) or (s, s, s, C_in, C_out); offset o of the rulebook uses
     kernel[o] (raster order). Rows that are not output sites come out as zeros.
     """
+    if dataflow == AUTO_DATAFLOW:
+        dataflow = "table" if rulebook.submanifold else "gather_scatter"
     if features.ndim == 3:  # stacked batch, shared kernel
         if dataflow == "table":
             return _table_batched(features, rulebook, kernel)
@@ -134,7 +141,7 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
         rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
         out = _table(rows, rulebook.neighbors, kernel)
     else:
-        raise ValueError(f"dataflow must be one of {DATAFLOWS}, got {dataflow!r}")
+        raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
     return jnp.where(rulebook.out_mask[:, None], out, 0)
 
 

@@ -74,8 +74,10 @@ class InstancePoseConfig:
     dropout: float = 0.015
     bn_momentum: float = 0.99
     head_hidden: tuple = field(default=None)
-    # "table": measured 1.9x faster than gather_scatter (fwd + bwd) for Plain12 at these row counts
-    dataflow: str = "table"
+    # "auto" = "table" on the submanifold convs (measured 1.9x faster than gather_scatter,
+    # fwd + bwd, for Plain12 at these row counts) and "gather_scatter" on Feature-Steering's
+    # dilating convs (2-3x faster there than the table; benchmarks/README.md)
+    dataflow: str = "auto"
     variant: str = "ss"
 
     def __post_init__(self):

@@ -96,21 +96,25 @@ class TrackingRunConfig(RunConfigMixin):
 # ----------------------------------------------------------------------------- presets
 #: CPU demo presets (<= 15 min each on 2 cores, data generation included).
 #: Clouds of 256 points on a 32^3 grid of 1.5 cm voxels (laptops reach 40 cm), the MLP head,
-#: Plain12; the category net refines the two finest levels in Feature-Steering.
+#: Plain12; the category net refines the two finest levels in Feature-Steering. The training
+#: scenes draw from 24 shapes per class (the test scenes from 3 others): with the generator's
+#: default of 6 the network learnt the training shapes (92.7 % within 10 deg 5 cm on held-out
+#: training-scene frames) far better than the unseen ones (10deg5cm mAP 50.1).
 CATEGORY_PRESETS: dict[str, dict[str, Any]] = {
     "category": dict(
-        synth=dict(n_train_scenes=30, n_test_scenes=6, frames_per_scene=16, workers=2),
+        synth=dict(n_train_scenes=30, n_test_scenes=6, frames_per_scene=16, workers=2,
+                   config=dict(train_models=24)),
         run=dict(
             model=dict(n_points=256, grid=32, voxel_size=0.015, head="mlp", steer_levels=(0, 1),
                        bn_momentum=0.9, n_iter=2),
-            train=dict(steps=900, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
-                       checkpoint_every=300, eval_every=300),
+            train=dict(steps=800, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
+                       checkpoint_every=400, eval_every=400),
             eval_samples=96,
         ),
     ),
     "tracking": dict(
         synth=dict(n_train_scenes=24, n_test_scenes=4, frames_per_scene=16, test_frames=40,
-                   workers=2),
+                   workers=2, config=dict(train_models=24)),
         run=dict(
             model=dict(n_points=256, head="mlp", bn_momentum=0.9),
             train=dict(steps=800, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
@@ -353,20 +357,22 @@ def evaluate_tracking(run_dir, dataset=None, subset: str | None = None, out_dir=
 def _demo_data(out_dir: Path, synth: dict, progress: bool) -> tuple[Path, float]:
     """Generate the preset's NOCS data under out_dir/data unless it is there already; the test
     videos may be longer (``test_frames``) and are then written as a second dataset."""
-    from ssconv_jax.data.nocs_synth import generate_nocs_dataset
+    from ssconv_jax.data.nocs_synth import NocsSynthConfig, generate_nocs_dataset
 
     t0 = time.time()
     data_dir = out_dir / "data"
     if not (data_dir / "synth_info.json").exists():
         test_frames = synth.get("test_frames")
+        config = NocsSynthConfig(**synth.get("config", {}))
         print(f"generating the synthetic NOCS dataset in {data_dir} ...")
         info = generate_nocs_dataset(data_dir, synth["n_train_scenes"],
                                      0 if test_frames else synth["n_test_scenes"],
-                                     synth["frames_per_scene"], seed=0, workers=synth["workers"],
-                                     progress=progress)
+                                     synth["frames_per_scene"], seed=0, config=config,
+                                     workers=synth["workers"], progress=progress)
         if test_frames:  # long test videos: a second root whose train split is empty
             generate_nocs_dataset(data_dir / "videos", 0, synth["n_test_scenes"], test_frames,
-                                  seed=1, workers=synth["workers"], progress=progress)
+                                  seed=1, config=config, workers=synth["workers"],
+                                  progress=progress)
         print(f"  {info['frames']} frames in {time.time() - t0:.0f} s")
     return data_dir, time.time() - t0
 

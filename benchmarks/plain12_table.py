@@ -13,7 +13,7 @@ process. Reported per variant:
   variants run sparse first, so the sparse numbers are their own peaks);
 * training: seconds, median step time, and the train step's compile count.
 
-    python3 benchmarks/plain12_table.py --quick   # this 2-core CPU: 32^3 grid of 1 cm, ~20-25 min
+    python3 benchmarks/plain12_table.py --quick   # this 2-core CPU: 32^3 grid of 1 cm, 36 min at load 3.5-7
     python3 benchmarks/plain12_table.py --full    # a GPU: the paper's 64^3 grid of 5 mm, 1024 points
 
 Writes ``benchmarks/results/plain12_table{,_full}.json`` and ``.md``.

@@ -21,20 +21,24 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 API_FILE = HERE / "api.md"
 
-#: (module, one-line description) in the order of the document. Category-level pose and tracking
-#: (models/category.py, pipelines/category*.py, data/nocs*) are in progress: their modules are not
-#: listed yet (the names that ``ssconv_jax.models`` exports appear under it).
+#: (module, one-line description) in the order of the document.
 MODULES = [
     ("ssconv_jax", "the functional core: sparse tensors, rulebooks, bases, convolution, norm, "
                    "gate, pooling, equivariance checks, pose geometry, training"),
     ("ssconv_jax.nn", "Flax (linen) modules"),
-    ("ssconv_jax.models", "backbones, pose heads, the instance-level pose network"),
+    ("ssconv_jax.models", "backbones, pose heads, the instance- and category-level pose networks"),
     ("ssconv_jax.parallel", "data parallelism over devices"),
     ("ssconv_jax.train", "the training loop, checkpoints, logs"),
     ("ssconv_jax.evaluate", "model-agnostic pose evaluation"),
     ("ssconv_jax.metrics", "pose metrics"),
+    ("ssconv_jax.category_metrics", "NOCS-protocol metrics (3D IoU, AP, mAP) and tracking metrics"),
     ("ssconv_jax.pipelines.instance", "instance-level pose: batches, task, predictor"),
     ("ssconv_jax.pipelines.instance_run", "instance-level pose: run configs and commands"),
+    ("ssconv_jax.pipelines.category", "category-level pose + size: samples, batches, task, predictor"),
+    ("ssconv_jax.pipelines.tracking", "category-level tracking (6-PACK protocol)"),
+    ("ssconv_jax.pipelines.category_run", "category-level pose and tracking: run configs and commands"),
+    ("ssconv_jax.data.nocs", "NOCS (REAL275 / CAMERA) reader"),
+    ("ssconv_jax.data.nocs_synth", "synthetic NOCS scenes and videos"),
     ("ssconv_jax.data.synth", "synthetic RGB-D frames in the BOP layout"),
     ("ssconv_jax.data.bop", "BOP dataset reader"),
     ("ssconv_jax.data.linemod", "DenseFusion LineMOD reader"),

@@ -50,7 +50,8 @@ _EXPORTS = {
     "trilinear_interpolate": "interp",
     "point_matching_loss": "losses",
     "point_features": "voxelize",
-    "voxelize": "voxelize",
+    # ``voxelize`` itself is not exported here: ``import ssconv_jax.voxelize`` (the submodule)
+    # would replace the function attribute; use ``from ssconv_jax.voxelize import voxelize``.
     "evaluate_predictor": "evaluate",
     "NonFiniteLossError": "train",
     "TrainConfig": "train",

@@ -96,10 +96,11 @@ class TrackingRunConfig(RunConfigMixin):
 # ----------------------------------------------------------------------------- presets
 #: CPU demo presets (<= 15 min each on 2 cores, data generation included).
 #: Clouds of 256 points on a 32^3 grid of 1.5 cm voxels (laptops reach 40 cm), the MLP head,
-#: Plain12; the category net refines the two finest levels in Feature-Steering. The training
-#: scenes draw from 24 shapes per class (the test scenes from 3 others): with the generator's
-#: default of 6 the network learnt the training shapes (92.7 % within 10 deg 5 cm on held-out
-#: training-scene frames) far better than the unseen ones (10deg5cm mAP 50.1).
+#: Plain12; the category net refines the two finest levels in Feature-Steering.
+#: Training shapes per class (the test scenes use 3 others): category 24 — with the generator's
+#: default 6 the network learnt its training shapes (92.7 % within 10 deg 5 cm on held-out
+#: training-scene frames) far better than unseen ones; tracking keeps 6 — measured with 24 it
+#: tracked worse in the same 800 steps (5deg5cm 27.0 vs 52.4 on the same test videos).
 CATEGORY_PRESETS: dict[str, dict[str, Any]] = {
     "category": dict(
         synth=dict(n_train_scenes=30, n_test_scenes=6, frames_per_scene=16, workers=2,
@@ -114,7 +115,7 @@ CATEGORY_PRESETS: dict[str, dict[str, Any]] = {
     ),
     "tracking": dict(
         synth=dict(n_train_scenes=24, n_test_scenes=4, frames_per_scene=16, test_frames=40,
-                   workers=2, config=dict(train_models=24)),
+                   workers=2),
         run=dict(
             model=dict(n_points=256, head="mlp", bn_momentum=0.9),
             train=dict(steps=800, batch_size=16, lr=0.01, decay_steps=300, log_every=25,

@@ -165,11 +165,17 @@ def test_category_cli_one_stage_train_and_evaluate(nocs_root, tmp_path):
 
 @pytest.mark.slow
 def test_category_cli_two_stage_train_resume_evaluate(nocs_root, tmp_path):
+    from ssconv_jax.pipelines.category_run import CategoryRunConfig, train_category
+    from ssconv_jax.pipelines.run_config import apply_overrides
+
     run = tmp_path / "cat2"
-    args = ["train", "--task", "category", "--dataset", str(nocs_root), "--out", str(run),
-            "--set", "model.voxel_size=0.03", "--set", "eval_samples=8"]
-    _cli(args + _common(steps=2))
-    _cli(args + _common(steps=3))  # resumes at step 2
+    sets = _common(steps=3)[:-1] + ["--set", "model.voxel_size=0.03", "--set", "eval_samples=8"]
+    overrides = [v for k, v in zip(sets[::2], sets[1::2], strict=True)]
+    cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)), overrides)
+    first = train_category(cfg, run, progress=False, stop_after=2)  # interrupted after 2 of 3
+    assert first["summary"]["steps"] == 2
+    _cli(["train", "--task", "category", "--dataset", str(nocs_root), "--out", str(run)] + sets
+         + ["--quiet"])  # resumes from the checkpoint at step 2
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert max(r["step"] for r in log if "step" in r) == 3
     _cli(["evaluate", "--checkpoint", str(run), "--quiet"])

@@ -28,6 +28,17 @@ BATCH_KEYS = ("points", "rgb", "n_valid", "R", "t", "K", "model_points", "diamet
               "symmetric", "obj_id", "scene_id", "im_id", "gt_id", "valid")
 
 
+def epoch_batch(seed: int, step: int, n_samples: int, batch_size: int):
+    """Sample indices and a point-sampling rng of training step ``step``, a pure function of it
+    (so a resumed run sees the same data): epoch e = step // (n_samples // batch_size) shuffles
+    the samples with SeedSequence([seed, e]); batch b of it draws with SeedSequence([seed, e, b]).
+    Returns (ids (batch_size,) int, numpy Generator)."""
+    epoch, b = divmod(int(step), n_samples // batch_size)
+    order = np.random.default_rng(np.random.SeedSequence([seed, epoch])).permutation(n_samples)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, epoch, b]))
+    return order[b * batch_size:(b + 1) * batch_size], rng
+
+
 def choose_indices(n_available: int, n: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """``n`` row indices into ``n_available`` rows and the number of distinct ones.
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax._checks import CapacityOverflowError
-from ssconv_jax.data.batching import choose_indices
+from ssconv_jax.data.batching import choose_indices, epoch_batch
 from ssconv_jax.data.nocs import NOCS_MUG, NOCS_SYMMETRIC
 from ssconv_jax.geometry import geodesic_distance
 from ssconv_jax.losses import masked_mean
@@ -172,11 +172,7 @@ class CategoryBatches:
         self.steps_per_epoch = len(samples) // batch_size
 
     def __call__(self, step: int) -> dict:
-        epoch, b = divmod(int(step), self.steps_per_epoch)
-        order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(
-            len(self.samples))
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, b]))
-        ids = order[b * self.batch_size:(b + 1) * self.batch_size]
+        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
         return _collate([make_category_example(self.samples[int(i)], rng, self.n_points)
                          for i in ids], self.class_ids)
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax._checks import CapacityOverflowError
-from ssconv_jax.data.batching import collate, make_example
+from ssconv_jax.data.batching import collate, epoch_batch, make_example
 from ssconv_jax.geometry import geodesic_distance, random_jitter_rotation
 from ssconv_jax.losses import masked_mean, point_matching_loss
 from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
@@ -68,11 +68,7 @@ class InstanceBatches:
         self.steps_per_epoch = len(samples) // batch_size
 
     def __call__(self, step: int) -> dict:
-        epoch, b = divmod(int(step), self.steps_per_epoch)
-        order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(
-            len(self.samples))
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, b]))
-        ids = order[b * self.batch_size:(b + 1) * self.batch_size]
+        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
         ex = [make_example(self.samples[int(i)], rng, self.n_points, self.n_model_points) for i in ids]
         return add_model_inputs(collate(ex), self.object_ids)
 

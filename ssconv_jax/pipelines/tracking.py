@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ssconv_jax.data.batching import choose_indices
+from ssconv_jax.data.batching import choose_indices, epoch_batch
 from ssconv_jax.pipelines.category import compose_srt, decompose_srt, is_symmetric
 
 __all__ = ["TrackingBatches", "TrackingSample", "box_crop", "closest_symmetric_rotation",
@@ -178,11 +178,7 @@ class TrackingBatches:
     def __call__(self, step: int) -> dict:
         from ssconv_jax.pipelines.category import _collate
 
-        epoch, b = divmod(int(step), self.steps_per_epoch)
-        order = np.random.default_rng(np.random.SeedSequence([self.seed, epoch])).permutation(
-            len(self.samples))
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, b]))
-        ids = order[b * self.batch_size:(b + 1) * self.batch_size]
+        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
         ex = [tracking_example(self.samples[int(i)], rng, self.n_points, self.rot_deg,
                                self.trans_m, self.size_log) for i in ids]
         return _collate(ex, self.class_ids)

@@ -61,8 +61,8 @@ def main() -> None:
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
-    from ssconv_jax.pipelines.instance import MODEL_KEYS, add_model_inputs, default_capacities
     from ssconv_jax.pipelines.instance_run import load_split
+    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, add_model_inputs, default_capacities
 
     gpu = jax.devices()[0].platform != "cpu"
     mode_name = "full" if args.full or (gpu and not args.quick) else "quick"

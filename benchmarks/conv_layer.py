@@ -46,7 +46,7 @@ import trimesh  # noqa: E402
 from trimesh.transformations import random_rotation_matrix, rotation_matrix  # noqa: E402
 
 import ssconv_jax as ss  # noqa: E402
-from ssconv_jax.conv import DEFAULT_DATAFLOW  # noqa: E402
+from ssconv_jax.core.conv import DEFAULT_DATAFLOW  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 VOXEL = 0.005  # metres

@@ -65,21 +65,25 @@ def main() -> None:
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
 
-    from ssconv_jax.activation import gate, gate_irreps
-    from ssconv_jax.basis import steerable_kernel
-    from ssconv_jax.conv import apply_rulebook
+    from ssconv_jax.core.basis import steerable_kernel
+    from ssconv_jax.core.conv import apply_rulebook
+    from ssconv_jax.core.gate import gate, gate_irreps
+    from ssconv_jax.core.norm import field_statistics, normalize_fields
+    from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
+    from ssconv_jax.core.pool import _pool_features
+    from ssconv_jax.core.rulebook import conv_rulebook, pool_rulebook
     from ssconv_jax.data.batching import collate, make_example
-    from ssconv_jax.interp import tensor_to_point
     from ssconv_jax.models.heads import HEADS
     from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
-    from ssconv_jax.neighbors import conv_rulebook, pool_rulebook
-    from ssconv_jax.nn.steering import FeatureSteering
-    from ssconv_jax.norm import field_statistics, normalize_fields
-    from ssconv_jax.pipelines.instance import MODEL_KEYS, add_model_inputs, default_capacities, instance_task
+    from ssconv_jax.models.steering import FeatureSteering
     from ssconv_jax.pipelines.instance_run import PRESETS, load_split
-    from ssconv_jax.pool import _pool_features
-    from ssconv_jax.train import TrainConfig, Trainer
-    from ssconv_jax.voxelize import point_features, voxelize
+    from ssconv_jax.pipelines.instance_task import (
+        MODEL_KEYS,
+        add_model_inputs,
+        default_capacities,
+        instance_task,
+    )
+    from ssconv_jax.training.trainer import TrainConfig, Trainer
 
     mode_name = "full" if args.full else "quick"
     preset = PRESETS["gpu" if args.full else "cpu"]

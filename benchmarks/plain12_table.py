@@ -90,7 +90,7 @@ def device_peak() -> int | None:
 
 
 def ensure_data(root: str, synth: dict) -> str:
-    from ssconv_jax.data.synth import SynthConfig, generate_bop_dataset
+    from ssconv_jax.data.synth.bop_scenes import SynthConfig, generate_bop_dataset
 
     if not os.path.exists(os.path.join(root, "models", "models_info.json")) or not os.path.exists(
             os.path.join(root, "test")):
@@ -128,14 +128,14 @@ def main() -> None:
     args = ap.parse_args()
 
     from ssconv_jax.data.batching import collate, make_example
-    from ssconv_jax.pipelines.instance import MODEL_KEYS, add_model_inputs, eval_apply
     from ssconv_jax.pipelines.instance_run import (
         evaluate_instance,
         load_instance_model,
         load_split,
         train_instance,
     )
-    from ssconv_jax.train import read_log
+    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, add_model_inputs, eval_apply
+    from ssconv_jax.training.trainer import read_log
 
     gpu = jax.devices()[0].platform != "cpu"
     mode_name = "full" if args.full or (gpu and not args.quick) else "quick"

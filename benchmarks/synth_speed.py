@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from ssconv_jax.data import raycast
-from ssconv_jax.data import render as rd
-from ssconv_jax.data.meshes import SYNTH_OBJECT_IDS, object_library
-from ssconv_jax.data.synth import frame_rng, generate_bop_dataset, render_frame
+from ssconv_jax.data.synth import raycast
+from ssconv_jax.data.synth import render as rd
+from ssconv_jax.data.synth.bop_scenes import frame_rng, generate_bop_dataset, render_frame
+from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, object_library
 
 
 def render_only(backend: str, frames: int) -> float:

@@ -27,25 +27,25 @@ MODULES = [
                    "gate, pooling, equivariance checks, pose geometry, training"),
     ("ssconv_jax.nn", "Flax (linen) modules"),
     ("ssconv_jax.models", "backbones, pose heads, the instance- and category-level pose networks"),
-    ("ssconv_jax.parallel", "data parallelism over devices"),
-    ("ssconv_jax.train", "the training loop, checkpoints, logs"),
-    ("ssconv_jax.evaluate", "model-agnostic pose evaluation"),
-    ("ssconv_jax.metrics", "pose metrics"),
-    ("ssconv_jax.category_metrics", "NOCS-protocol metrics (3D IoU, AP, mAP) and tracking metrics"),
-    ("ssconv_jax.pipelines.instance", "instance-level pose: batches, task, predictor"),
+    ("ssconv_jax.training.parallel", "data parallelism over devices"),
+    ("ssconv_jax.training.trainer", "the training loop, checkpoints, logs"),
+    ("ssconv_jax.metrics.instance_eval", "model-agnostic pose evaluation"),
+    ("ssconv_jax.metrics.pose", "pose metrics"),
+    ("ssconv_jax.metrics.category", "NOCS-protocol metrics (3D IoU, AP, mAP) and tracking metrics"),
+    ("ssconv_jax.pipelines.instance_task", "instance-level pose: batches, task, predictor"),
     ("ssconv_jax.pipelines.instance_run", "instance-level pose: run configs and commands"),
-    ("ssconv_jax.pipelines.category", "category-level pose + size: samples, batches, task, predictor"),
-    ("ssconv_jax.pipelines.tracking", "category-level tracking (6-PACK protocol)"),
+    ("ssconv_jax.pipelines.category_task", "category-level pose + size: samples, batches, task, predictor"),
+    ("ssconv_jax.pipelines.tracking_task", "category-level tracking (6-PACK protocol)"),
     ("ssconv_jax.pipelines.category_run", "category-level pose and tracking: run configs and commands"),
-    ("ssconv_jax.data.nocs", "NOCS (REAL275 / CAMERA) reader"),
-    ("ssconv_jax.data.nocs_synth", "synthetic NOCS scenes and videos"),
-    ("ssconv_jax.data.synth", "synthetic RGB-D frames in the BOP layout"),
-    ("ssconv_jax.data.bop", "BOP dataset reader"),
-    ("ssconv_jax.data.linemod", "DenseFusion LineMOD reader"),
+    ("ssconv_jax.data.readers.nocs", "NOCS (REAL275 / CAMERA) reader"),
+    ("ssconv_jax.data.synth.nocs_scenes", "synthetic NOCS scenes and videos"),
+    ("ssconv_jax.data.synth.bop_scenes", "synthetic RGB-D frames in the BOP layout"),
+    ("ssconv_jax.data.readers.bop", "BOP dataset reader"),
+    ("ssconv_jax.data.readers.linemod", "DenseFusion LineMOD reader"),
     ("ssconv_jax.data.sample", "object samples and back-projection"),
     ("ssconv_jax.data.batching", "fixed-size point sets and batches"),
-    ("ssconv_jax.data.inputs", "cloud files, RGB-D clouds, pose JSON"),
-    ("ssconv_jax.data.meshes", "the procedural object library"),
+    ("ssconv_jax.data.io.inputs", "cloud files, RGB-D clouds, pose JSON"),
+    ("ssconv_jax.data.synth.meshes", "the procedural object library"),
 ]
 
 
@@ -64,8 +64,8 @@ def public_names(module_name: str) -> list[str]:
 
 def resolve(module_name: str, name: str):
     """The object a public name stands for. Top-level exports are looked up in their defining
-    module: ``ssconv_jax.voxelize`` is also a submodule, which shadows the lazily exported
-    function of that name once ``import ssconv_jax.voxelize`` has run."""
+    module: ``ssconv_jax.core.point_voxel`` is also a submodule, which shadows the lazily exported
+    function of that name once ``import ssconv_jax.core.point_voxel`` has run."""
     if module_name == "ssconv_jax":
         top = importlib.import_module("ssconv_jax")
         return getattr(importlib.import_module(f"ssconv_jax.{top._EXPORTS[name]}"), name)

@@ -48,8 +48,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import ssconv_jax as sj
-from ssconv_jax.basis import basis_elements
-from ssconv_jax.nn import SSConvNet
+from ssconv_jax.core.basis import basis_elements
+from ssconv_jax.models import SSConvNet
 
 print("jax", jax.__version__, jax.devices())"""),
     ("md", """## Basis kernels
@@ -324,9 +324,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ssconv_jax.data.batching import collate, make_example
-from ssconv_jax.data.synth import generate_bop_dataset
+from ssconv_jax.data.synth.bop_scenes import generate_bop_dataset
 from ssconv_jax.models.backbones import BackboneSpec
-from ssconv_jax.pipelines.instance import make_predictor
+from ssconv_jax.pipelines.instance_task import make_predictor
 from ssconv_jax.pipelines.instance_run import (
     InstanceRunConfig,
     evaluate_instance,
@@ -334,7 +334,7 @@ from ssconv_jax.pipelines.instance_run import (
     load_split,
     train_instance,
 )
-from ssconv_jax.train import read_log
+from ssconv_jax.training.trainer import read_log
 
 warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm without ipywidgets
 work = Path(tempfile.mkdtemp(prefix="ssconv_nb3_"))

@@ -1,4 +1,4 @@
-"""A BOP-format dataset written by a tool chain independent of :mod:`ssconv_jax.data.synth`.
+"""A BOP-format dataset written by a tool chain independent of :mod:`ssconv_jax.data.synth.bop_scenes`.
 
 Hand-placed boxes (a symmetric cube and an asymmetric box) are rendered by an analytic
 ray / oriented-box intersection per pixel (numpy), images go through PIL, annotations through

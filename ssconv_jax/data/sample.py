@@ -8,8 +8,11 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
+import yaml
+from PIL import Image
 
-from ssconv_jax.data.errors import DatasetFormatError
+from ssconv_jax.data.io.errors import DatasetFormatError
 
 
 @dataclass
@@ -81,7 +84,6 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float, mask: 
 def read_png(path: str, kind: str) -> np.ndarray:
     """Read a PNG as ``kind``: "rgb" -> (H, W, 3) uint8; "depth" -> (H, W) uint16;
     "mask" -> (H, W) bool (first channel > 127, so 0/255 and 3-channel 255 masks both work)."""
-    from PIL import Image
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, f"{kind} image not found")
@@ -126,7 +128,6 @@ def read_json(path: str):
 
 def read_yaml(path: str):
     """Load a YAML file (safe loader: no code runs), with errors naming the file."""
-    import yaml
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "file not found")
@@ -140,7 +141,6 @@ def read_yaml(path: str):
 
 def read_ply_vertices_mm(path: str) -> np.ndarray:
     """Vertices of a PLY mesh stored in millimetres, returned as (V, 3) float32 metres."""
-    import trimesh
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "model file not found")

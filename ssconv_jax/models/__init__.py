@@ -1,4 +1,5 @@
-"""Pose networks: backbones (Plain12, Plain24, Plain24Lite), per-point heads, InstancePoseNet,
+"""Networks: SSConvNet, backbones (Plain12, Plain24, Plain24Lite), Feature-Steering, the
+comparison baselines, per-point heads, InstancePoseNet,
 CategoryPoseNet (pose + size + NOCS) and the one-stage tracking config."""
 
 from ssconv_jax.models.backbones import BACKBONES, Backbone, BackboneSpec, backbone_spec
@@ -11,8 +12,10 @@ from ssconv_jax.models.category import (
 )
 from ssconv_jax.models.heads import HEADS, EquivariantPoseHead, MLPPoseHead, pose_from_votes
 from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+from ssconv_jax.models.ssconv_net import SSConvNet
+from ssconv_jax.models.steering import FeatureSteering, steer
 
 __all__ = ["BACKBONES", "Backbone", "BackboneSpec", "CategoryPoseConfig", "CategoryPoseNet",
-           "EquivariantPoseHead", "HEADS", "InstancePoseConfig", "InstancePoseNet", "MLPPoseHead",
-           "NOCS_CLASS_IDS", "TrackingPoseConfig", "backbone_spec", "pose_from_votes",
-           "tracking_config"]
+           "EquivariantPoseHead", "FeatureSteering", "HEADS", "InstancePoseConfig", "InstancePoseNet", "MLPPoseHead",
+           "NOCS_CLASS_IDS", "SSConvNet", "TrackingPoseConfig", "backbone_spec", "pose_from_votes",
+           "steer", "tracking_config"]

@@ -13,10 +13,10 @@ from typing import Sequence
 import e3nn_jax as e3nn
 import flax.linen as nn
 
-from ssconv_jax.conv import DEFAULT_DATAFLOW
-from ssconv_jax.irreps import steerable_irreps
-from ssconv_jax.nn.net import SSConvNet
-from ssconv_jax.sparse import SparseTensor
+from ssconv_jax.core.conv import DEFAULT_DATAFLOW
+from ssconv_jax.core.irreps import steerable_irreps
+from ssconv_jax.core.sparse import SparseTensor
+from ssconv_jax.models.ssconv_net import SSConvNet
 
 __all__ = ["BACKBONES", "Backbone", "BackboneSpec", "backbone_spec"]
 

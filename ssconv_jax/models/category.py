@@ -16,7 +16,7 @@ sizes and NOCS predictions unchanged (exactly, for grid rotations): the size and
 
 The tracking network (:func:`tracking_config`) is the same module in one stage, fed with the
 cloud already expressed in the previous frame's normalised box frame; its output is the
-relative pose and size (see ``ssconv_jax.pipelines.tracking``).
+relative pose and size (see ``ssconv_jax.pipelines.tracking_task``).
 """
 
 from __future__ import annotations
@@ -29,12 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax.interp import tensor_to_point
+from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
 from ssconv_jax.models.backbones import Backbone
 from ssconv_jax.models.heads import HEADS, pose_from_votes
 from ssconv_jax.models.instance import InstancePoseConfig, _centroid
-from ssconv_jax.nn.steering import FeatureSteering
-from ssconv_jax.voxelize import point_features, voxelize
+from ssconv_jax.models.steering import FeatureSteering
 
 __all__ = ["CategoryPoseConfig", "CategoryPoseNet", "NOCS_CLASS_IDS", "TrackingPoseConfig",
            "tracking_config"]

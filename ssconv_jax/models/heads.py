@@ -24,7 +24,7 @@ import e3nn_jax as e3nn
 import flax.linen as nn
 import jax.numpy as jnp
 
-from ssconv_jax.geometry import gram_schmidt
+from ssconv_jax.core.rotations import gram_schmidt
 
 __all__ = ["EquivariantPoseHead", "MLPPoseHead", "HEADS", "pose_from_votes"]
 

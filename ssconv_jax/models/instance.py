@@ -20,13 +20,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ssconv_jax.geometry import compose_poses
-from ssconv_jax.interp import tensor_to_point
+from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
+from ssconv_jax.core.rotations import compose_poses
 from ssconv_jax.models.backbones import BackboneSpec, backbone_spec
+from ssconv_jax.models.baselines import VARIANTS, make_backbone
 from ssconv_jax.models.heads import HEADS, pose_from_votes
-from ssconv_jax.models.variants import VARIANTS, make_backbone
-from ssconv_jax.nn.steering import FeatureSteering
-from ssconv_jax.voxelize import point_features, voxelize
+from ssconv_jax.models.steering import FeatureSteering
 
 __all__ = ["InstancePoseConfig", "InstancePoseNet"]
 

@@ -1,21 +1,13 @@
-"""Flax (linen) modules: thin parameter holders over the pure functions of ssconv_jax."""
+"""Flax (linen) layers: thin parameter holders over the pure functions of :mod:`ssconv_jax.core`.
+
+Networks built from them (SSConvNet, backbones, Feature-Steering, pose nets) are in
+:mod:`ssconv_jax.models`.
+"""
 
 from ssconv_jax.nn.block import SSConvBlock
 from ssconv_jax.nn.conv import SSConv, kernel_of
 from ssconv_jax.nn.dropout import FieldDropout
-from ssconv_jax.nn.net import SSConvNet
 from ssconv_jax.nn.norm import SteerableBatchNorm
 from ssconv_jax.nn.pool import AvgPool
-from ssconv_jax.nn.steering import FeatureSteering, steer
 
-__all__ = [
-    "AvgPool",
-    "FeatureSteering",
-    "FieldDropout",
-    "SSConv",
-    "SSConvBlock",
-    "SSConvNet",
-    "SteerableBatchNorm",
-    "kernel_of",
-    "steer",
-]
+__all__ = ["AvgPool", "FieldDropout", "SSConv", "SSConvBlock", "SteerableBatchNorm", "kernel_of"]

@@ -6,15 +6,15 @@ from typing import Sequence
 
 import flax.linen as nn
 
-from ssconv_jax._checks import as_irreps
-from ssconv_jax.activation import gate, gate_irreps
-from ssconv_jax.basis import DEFAULT_SIGMA
-from ssconv_jax.conv import DEFAULT_DATAFLOW
-from ssconv_jax.neighbors import Rulebook
+from ssconv_jax.core.basis import DEFAULT_SIGMA
+from ssconv_jax.core.checks import as_irreps
+from ssconv_jax.core.conv import DEFAULT_DATAFLOW
+from ssconv_jax.core.gate import gate, gate_irreps
+from ssconv_jax.core.rulebook import Rulebook
+from ssconv_jax.core.sparse import SparseTensor
 from ssconv_jax.nn.conv import SSConv
 from ssconv_jax.nn.dropout import FieldDropout
 from ssconv_jax.nn.norm import SteerableBatchNorm
-from ssconv_jax.sparse import SparseTensor
 
 
 class SSConvBlock(nn.Module):

@@ -8,11 +8,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ssconv_jax._checks import as_irreps
-from ssconv_jax.basis import DEFAULT_SIGMA, num_basis, steerable_kernel
-from ssconv_jax.conv import DEFAULT_DATAFLOW, sparse_conv
-from ssconv_jax.neighbors import Rulebook
-from ssconv_jax.sparse import SparseTensor
+from ssconv_jax.core.basis import DEFAULT_SIGMA, num_basis, steerable_kernel
+from ssconv_jax.core.checks import as_irreps
+from ssconv_jax.core.conv import DEFAULT_DATAFLOW, sparse_conv
+from ssconv_jax.core.rulebook import Rulebook
+from ssconv_jax.core.sparse import SparseTensor
 
 
 class SSConv(nn.Module):

@@ -6,7 +6,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ssconv_jax.sparse import SparseTensor
+from ssconv_jax.core.sparse import SparseTensor
 
 
 class FieldDropout(nn.Module):

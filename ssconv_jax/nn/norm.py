@@ -5,8 +5,8 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from ssconv_jax.norm import field_statistics, normalize_fields
-from ssconv_jax.sparse import SparseTensor
+from ssconv_jax.core.norm import field_statistics, normalize_fields
+from ssconv_jax.core.sparse import SparseTensor
 
 
 class SteerableBatchNorm(nn.Module):

@@ -1,12 +1,12 @@
-"""AvgPool: a parameter-free module over ``ssconv_jax.pool.avg_pool``."""
+"""AvgPool: a parameter-free module over ``ssconv_jax.core.pool.avg_pool``."""
 
 from __future__ import annotations
 
 import flax.linen as nn
 
-from ssconv_jax.neighbors import Rulebook
-from ssconv_jax.pool import avg_pool
-from ssconv_jax.sparse import SparseTensor
+from ssconv_jax.core.pool import avg_pool
+from ssconv_jax.core.rulebook import Rulebook
+from ssconv_jax.core.sparse import SparseTensor
 
 
 class AvgPool(nn.Module):

@@ -17,14 +17,38 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import numpy as np
 
-from ssconv_jax.models.category import CategoryPoseConfig, TrackingPoseConfig
+from ssconv_jax.data.readers.nocs import NocsDataset
+from ssconv_jax.data.synth.nocs_scenes import NocsSynthConfig, generate_nocs_dataset
+from ssconv_jax.metrics.category import evaluate_nocs, tracking_metrics
+from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet, TrackingPoseConfig
+from ssconv_jax.pipelines.capacity import measure_capacities
+from ssconv_jax.pipelines.category_task import (
+    CategoryBatches,
+    _collate,
+    category_capacities,
+    category_task,
+    class_mean_sizes,
+    load_category_samples,
+    make_category_example,
+    make_category_predictor,
+    predict_frames,
+)
 from ssconv_jax.pipelines.instance_run import _split_val
+from ssconv_jax.pipelines.instance_task import check_overflow
 from ssconv_jax.pipelines.run_config import RunConfigMixin, apply_overrides, restore_run
-from ssconv_jax.train import TrainConfig
+from ssconv_jax.pipelines.tracking_task import (
+    TrackingBatches,
+    load_tracking_samples,
+    track_dataset,
+    tracking_example,
+)
+from ssconv_jax.training.trainer import TrainConfig, load_run_config
+from ssconv_jax.training.trainer import train as run_training
 
 __all__ = ["CategoryRunConfig", "TrackingRunConfig", "CATEGORY_PRESETS", "evaluate_category",
            "evaluate_tracking", "load_category_model", "run_demo_category", "run_demo_tracking",
@@ -146,20 +170,6 @@ def train_category(config: CategoryRunConfig, out_dir, resume: bool = True, prog
 
     ``samples`` (optional): CategorySample list to train on instead of reading the dataset.
     """
-    from ssconv_jax.models.category import CategoryPoseNet
-    from ssconv_jax.pipelines.category import (
-        CategoryBatches,
-        _collate,
-        category_capacities,
-        category_task,
-        class_mean_sizes,
-        load_category_samples,
-        make_category_example,
-        make_category_predictor,
-    )
-    from ssconv_jax.pipelines.instance import check_overflow
-    from ssconv_jax.train import load_run_config
-    from ssconv_jax.train import train as run_training
 
     out_dir = Path(out_dir)
     if resume and (out_dir / "config.json").exists():
@@ -237,8 +247,6 @@ def evaluate_category(run_dir, dataset=None, subset: str | None = None, n_iter: 
     NOCS protocol (ground-truth masks and classes as the detections). Writes ``results.json``
     (mAP table, per-class AP, the legacy-IoU mAP for comparison) and ``ap_curves.png`` into
     ``out_dir`` (default: the run folder). Returns {"eval", "legacy", "table", "fps", ...}."""
-    from ssconv_jax.category_metrics import evaluate_nocs
-    from ssconv_jax.pipelines.category import load_category_samples, make_category_predictor, predict_frames
 
     model, variables, config = load_category_model(run_dir, which)
     if samples is None:
@@ -278,16 +286,8 @@ def _json_default(value):
 def train_tracking(config: TrackingRunConfig, out_dir, resume: bool = True, progress: bool = True,
                    stop_after: int | None = None, samples=None) -> dict:
     """Train the one-stage tracking net on perturbed previous estimates (see
-    :mod:`ssconv_jax.pipelines.tracking`)."""
-    from types import SimpleNamespace
+    :mod:`ssconv_jax.pipelines.tracking_task`)."""
 
-    from ssconv_jax.models.category import CategoryPoseNet
-    from ssconv_jax.pipelines.capacity import measure_capacities
-    from ssconv_jax.pipelines.category import category_task
-    from ssconv_jax.pipelines.instance import check_overflow
-    from ssconv_jax.pipelines.tracking import TrackingBatches, load_tracking_samples, tracking_example
-    from ssconv_jax.train import load_run_config
-    from ssconv_jax.train import train as run_training
 
     out_dir = Path(out_dir)
     if resume and (out_dir / "config.json").exists():
@@ -332,10 +332,6 @@ def evaluate_tracking(run_dir, dataset=None, subset: str | None = None, out_dir=
                       progress: bool = True, which: str = "latest", seed: int = 0) -> dict:
     """Track every object of every video of a NOCS subset (6-PACK protocol) and score it.
     Writes ``tracking_results.json``; returns {"metrics", "table", "fps", ...}."""
-    from ssconv_jax.category_metrics import tracking_metrics
-    from ssconv_jax.data.nocs import NocsDataset
-    from ssconv_jax.pipelines.category import make_category_predictor
-    from ssconv_jax.pipelines.tracking import track_dataset
 
     model, variables, config = load_category_model(run_dir, which, task="tracking")
     ds = NocsDataset(dataset or config.dataset, subset or config.test_subset)
@@ -358,7 +354,6 @@ def evaluate_tracking(run_dir, dataset=None, subset: str | None = None, out_dir=
 def _demo_data(out_dir: Path, synth: dict, progress: bool) -> tuple[Path, float]:
     """Generate the preset's NOCS data under out_dir/data unless it is there already; the test
     videos may be longer (``test_frames``) and are then written as a second dataset."""
-    from ssconv_jax.data.nocs_synth import NocsSynthConfig, generate_nocs_dataset
 
     t0 = time.time()
     data_dir = out_dir / "data"

@@ -20,11 +20,30 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-from ssconv_jax.models.instance import InstancePoseConfig
-from ssconv_jax.pipelines.run_config import RunConfigMixin, apply_overrides
-from ssconv_jax.train import TrainConfig
+from ssconv_jax.data.batching import choose_indices, collate, make_example
+from ssconv_jax.data.readers.bop import BopDataset
+from ssconv_jax.data.sample import EmptySampleError
+from ssconv_jax.data.synth.bop_scenes import SynthConfig, generate_bop_dataset
+from ssconv_jax.data.synth.meshes import object_library
+from ssconv_jax.metrics.instance_eval import evaluate_predictor
+from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+from ssconv_jax.pipelines.instance_task import (
+    InstanceBatches,
+    check_overflow,
+    default_capacities,
+    eval_apply,
+    instance_task,
+    make_predictor,
+    object_index,
+    pose_equivariance_error,
+)
+from ssconv_jax.pipelines.run_config import RunConfigMixin, apply_overrides, restore_run
+from ssconv_jax.training.trainer import TrainConfig, load_run_config
+from ssconv_jax.training.trainer import train as run_training
 
 __all__ = ["InstanceRunConfig", "PRESETS", "evaluate_instance", "load_instance_model",
            "predict_instance", "run_demo", "train_instance"]
@@ -108,10 +127,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # ----------------------------------------------------------------------------- data
 def load_split(root, split: str, objects=None, mask: str = "visib", progress: bool = True):
     """All samples of one BOP split (objects filtered), read into memory with a progress bar."""
-    from tqdm import tqdm
 
-    from ssconv_jax.data.bop import BopDataset
-    from ssconv_jax.data.sample import EmptySampleError
 
     ds = BopDataset(root, split, obj_ids=objects, mask=mask)
     out, empty = [], 0
@@ -148,16 +164,6 @@ def train_instance(config: InstanceRunConfig, out_dir, resume: bool = True, prog
     config.json (``meta["run"]`` is the resolved InstanceRunConfig: measured capacities and
     object ids included, so ``load_instance_model`` rebuilds the identical network).
     """
-    from ssconv_jax.models.instance import InstancePoseNet
-    from ssconv_jax.pipelines.instance import (
-        InstanceBatches,
-        check_overflow,
-        default_capacities,
-        instance_task,
-        make_predictor,
-    )
-    from ssconv_jax.train import load_run_config
-    from ssconv_jax.train import train as run_training
 
     out_dir = Path(out_dir)
     if resume and (out_dir / "config.json").exists():
@@ -185,7 +191,7 @@ def train_instance(config: InstanceRunConfig, out_dir, resume: bool = True, prog
         val_eval = val_s[: config.eval_samples]
 
         def evaluate(state):
-            from ssconv_jax.evaluate import evaluate_predictor
+            from ssconv_jax.metrics.instance_eval import evaluate_predictor
 
             pred = make_predictor(net, {"params": state.params, "batch_stats": state.batch_stats})
             res = evaluate_predictor(pred, val_eval, batch_size=min(16, len(val_eval)),
@@ -210,8 +216,6 @@ def train_instance(config: InstanceRunConfig, out_dir, resume: bool = True, prog
 def load_instance_model(run_dir, which: str = "best"):
     """(net, variables, InstanceRunConfig) of a run folder; ``which`` = "best" (falls back to
     the latest checkpoint when the run has no best/) or "latest"."""
-    from ssconv_jax.models.instance import InstancePoseNet
-    from ssconv_jax.pipelines.run_config import restore_run
 
     meta, variables = restore_run(run_dir, "instance", which)
     config = InstanceRunConfig.from_dict(meta["run"])
@@ -228,8 +232,6 @@ def evaluate_instance(run_dir, dataset=None, split: str | None = None, objects=N
     ``out_dir`` (default: the run folder). ``names`` maps object ids to names for the table.
     Returns the EvalResult.
     """
-    from ssconv_jax.evaluate import evaluate_predictor
-    from ssconv_jax.pipelines.instance import make_predictor
 
     net, variables, config = load_instance_model(run_dir, which)
     known = set(config.model.object_ids)
@@ -257,10 +259,7 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
     """Pose of one segmented cloud: points (P, 3) metres (camera frame), rgb (P, 3) in [0, 1]
     (grey when None). The cloud is resampled to the network's N points. Returns
     {"R", "t", "R1", "t1", "obj_id", "n_points_in", "time_s"} (time_s includes compilation)."""
-    import jax.numpy as jnp
 
-    from ssconv_jax.data.batching import choose_indices
-    from ssconv_jax.pipelines.instance import eval_apply, object_index
 
     net, variables, config = load_instance_model(run_dir, which)
     points = np.asarray(points, np.float32)
@@ -284,7 +283,7 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
               jnp.ones((1, len(idx)), bool), jnp.asarray(oi))
     out = {k: np.asarray(v)[0] for k, v in out.items() if k in ("R", "t", "R1", "t1", "overflow")}
     if out.pop("overflow"):
-        from ssconv_jax._checks import CapacityOverflowError
+        from ssconv_jax.core.checks import CapacityOverflowError
 
         raise CapacityOverflowError("points: this cloud needs more rows than the network's capacities")
     out.update(obj_id=int(obj_id), n_points_in=int(len(points)), time_s=time.time() - t0)
@@ -293,11 +292,9 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
 
 def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None, which: str = "best",
                          samples=None):
-    """:func:`~ssconv_jax.pipelines.instance.pose_equivariance_error` of a trained run on the
+    """:func:`~ssconv_jax.pipelines.instance_task.pose_equivariance_error` of a trained run on the
     first ``n_samples`` clouds of its test split (or of ``samples``), under the 23
     non-identity grid rotations."""
-    from ssconv_jax.data.batching import collate, make_example
-    from ssconv_jax.pipelines.instance import pose_equivariance_error
 
     net, variables, config = load_instance_model(run_dir, which)
     if samples is None:
@@ -314,7 +311,6 @@ def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, 
              resume: bool = True) -> dict:
     """Generate the preset's synthetic BOP dataset (if absent), train, evaluate on the held-out
     test split, print the per-object ADD(-S) table. Returns a summary dict (also results.json)."""
-    from ssconv_jax.data.synth import SynthConfig, generate_bop_dataset
 
     if preset not in PRESETS:
         raise ValueError(f"preset: unknown {preset!r}; choose one of {sorted(PRESETS)}")
@@ -339,7 +335,6 @@ def run_demo(out_dir="ssconv_demo", preset: str = "cpu", progress: bool = True, 
     trained = train_instance(run, run_dir, resume=resume, progress=progress)
     t_train = time.time() - t1
     t2 = time.time()
-    from ssconv_jax.data.meshes import object_library
 
     names = {k: v.name for k, v in object_library().items()}
     cfg = trained["summary"]["config"]

@@ -4,14 +4,26 @@ trips with nested ``model`` and ``train`` sections, and ``--set section.key=valu
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import ClassVar
+
+import yaml
+
+from ssconv_jax.training.trainer import (
+    BEST_DIR,
+    CHECKPOINT_DIR,
+    TrainConfig,
+    latest_step,
+    load_run_config,
+    restore_checkpoint,
+)
 
 __all__ = ["RunConfigMixin", "apply_overrides"]
 
 
 class RunConfigMixin:
     """For a dataclass with a ``model`` field (of ``model_class``) and a ``train`` field
-    (:class:`~ssconv_jax.train.TrainConfig`); ``int_tuple_fields`` hold tuples of ints or None."""
+    (:class:`~ssconv_jax.training.trainer.TrainConfig`); ``int_tuple_fields`` hold tuples of ints or None."""
 
     model_class: ClassVar[type]
     int_tuple_fields: ClassVar[tuple[str, ...]] = ()
@@ -26,7 +38,6 @@ class RunConfigMixin:
 
     @classmethod
     def from_dict(cls, d: dict):
-        from ssconv_jax.train import TrainConfig
 
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
@@ -45,7 +56,6 @@ class RunConfigMixin:
     @classmethod
     def load(cls, path):
         """From a YAML or JSON file."""
-        import yaml
 
         with open(path) as f:
             data = yaml.safe_load(f) or {}
@@ -57,7 +67,6 @@ class RunConfigMixin:
 def apply_overrides(config, overrides):
     """``["train.steps=100", "model.head=mlp", ...]`` applied to a run config (values parsed as
     YAML); returns a new config of the same type."""
-    import yaml
 
     d = config.to_dict()
     for item in overrides or ():
@@ -79,9 +88,7 @@ def restore_run(run_dir, task: str, which: str = "best"):
     """(meta of config.json, variables {"params", "batch_stats"}) of a run folder of ``task``;
     ``which`` = "best" (falls back to the latest checkpoint when the run has no best/) or
     "latest". Clear errors for a missing folder, another task's run or no checkpoint."""
-    from pathlib import Path
 
-    from ssconv_jax.train import BEST_DIR, CHECKPOINT_DIR, latest_step, load_run_config, restore_checkpoint
 
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():

@@ -22,7 +22,7 @@ SYNTH_SIZE = (160, 120)
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory):
-    from ssconv_jax.data.synth import generate_bop_dataset
+    from ssconv_jax.data.synth.bop_scenes import generate_bop_dataset
 
     root = tmp_path_factory.mktemp("synth")
     generate_bop_dataset(root, n_train=3, n_test=2, objects=SYNTH_OBJECTS, seed=SYNTH_SEED,

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ssconv_jax.equivariance import grid_rotations
+from ssconv_jax.core.equivariance import grid_rotations
 from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet, tracking_config
 from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, surface_cloud
 

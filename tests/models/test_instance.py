@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ssconv_jax.equivariance import grid_rotations
+from ssconv_jax.core.equivariance import grid_rotations
 from ssconv_jax.models.instance import InstancePoseConfig
 from tests.pose_helpers import batch_of, surface_cloud, tiny_config, tiny_net
 

@@ -1,0 +1,233 @@
+"""Config dataclasses <-> plain dicts (JSON / YAML), one generic implementation for every config.
+
+``config_from_dict(Cls, data)`` checks every key and value against the dataclass's annotations
+before the constructor (and its own ``__post_init__`` range checks) runs:
+
+* an unknown key is an error that names it and lists the known ones;
+* values are converted to the annotated type where that is lossless (``"1e-3"`` -> float, a
+  YAML list -> tuple, a nested dict -> the nested config) and refused otherwise, with a message
+  ``Cls.field: expected ..., got ...``; booleans are never taken for numbers;
+* floats must be finite (NaN and infinities would be written into ``config.json`` and are never
+  a meaningful setting).
+
+``ConfigMixin`` gives a dataclass ``to_dict`` / ``from_dict`` / ``load`` (YAML or JSON, safe-loaded).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import yaml
+
+__all__ = ["ConfigError", "ConfigMixin", "config_from_dict", "config_to_dict", "load_mapping"]
+
+
+class ConfigError(ValueError):
+    """A config key or value is invalid; the message starts with ``Class.field``."""
+
+
+def _hints(cls) -> dict[str, Any]:
+    module = sys.modules.get(cls.__module__)
+    return typing.get_type_hints(cls, globalns=vars(module) if module else None)
+
+
+def _union_args(tp) -> tuple | None:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return typing.get_args(tp)
+    return None
+
+
+def _describe(tp) -> str:
+    args = _union_args(tp)
+    if args:
+        return " or ".join(_describe(a) for a in args)
+    if tp is type(None):
+        return "null"
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        inner = typing.get_args(tp)
+        if len(inner) == 2 and inner[1] is Ellipsis:
+            return f"a list of {_describe(inner[0])}"
+        return f"a list of {len(inner)} values" if inner else "a list"
+    return {int: "an int", float: "a number", bool: "true or false", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp)))
+
+
+class _Mismatch(Exception):
+    pass
+
+
+def _convert(value, tp, where: str):
+    """``value`` as type ``tp`` or _Mismatch (message built by the caller)."""
+    if tp is Any:
+        return value
+    args = _union_args(tp)
+    if args:
+        if value is None:
+            if type(None) in args:
+                return None
+            raise _Mismatch
+        for a in args:  # the first alternative that takes the value (a None member is skipped)
+            if a is type(None):
+                continue
+            try:
+                return _convert(value, a, where)
+            except (_Mismatch, ConfigError):
+                continue
+        raise _Mismatch
+    if tp is type(None):
+        if value is None:
+            return None
+        raise _Mismatch
+    if tp is bool:
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        raise _Mismatch
+    if tp is int:
+        if isinstance(value, (bool, np.bool_)):
+            raise _Mismatch
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if isinstance(value, (float, np.floating)) and float(value).is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value.strip())
+            except ValueError:
+                raise _Mismatch from None
+        raise _Mismatch
+    if tp is float:
+        if isinstance(value, (bool, np.bool_)):
+            raise _Mismatch
+        if isinstance(value, str):
+            try:
+                value = float(value.strip())
+            except ValueError:
+                raise _Mismatch from None
+        if not isinstance(value, (int, float, np.integer, np.floating)):
+            raise _Mismatch
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be a finite number, got {value!r}")
+        return value
+    if tp is str:
+        if isinstance(value, (str, os.PathLike)):
+            return os.fspath(value)
+        raise _Mismatch
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if isinstance(value, tp):
+            return value
+        if isinstance(value, Mapping):
+            build = getattr(tp, "from_dict", None)
+            return build(value) if build is not None else config_from_dict(tp, value, where)
+        raise _Mismatch
+    origin = typing.get_origin(tp)
+    if tp is tuple or origin is tuple:
+        if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, (list, tuple, np.ndarray)):
+            raise _Mismatch
+        inner = typing.get_args(tp)
+        if not inner:  # bare ``tuple``: nested lists become nested tuples
+            return _deep_tuple(value)
+        if len(inner) == 2 and inner[1] is Ellipsis:
+            return tuple(_convert(v, inner[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(inner):
+            raise _Mismatch
+        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, inner)))
+    if isinstance(tp, type):
+        if isinstance(value, tp):
+            return value
+        raise _Mismatch
+    return value
+
+
+def _deep_tuple(value):
+    if isinstance(value, (list, tuple)):
+        return tuple(_deep_tuple(v) for v in value)
+    return value
+
+
+def config_from_dict(cls, data: Mapping[str, Any], where: str | None = None):
+    """An instance of dataclass ``cls`` from ``data`` (missing keys take their defaults).
+
+    Raises :class:`ConfigError` naming the key (``where.key``, ``where`` defaulting to the class
+    name) for unknown keys, values of the wrong type and non-finite floats.
+    """
+    where = where or cls.__name__
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of keys, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; known keys: "
+                          f"{', '.join(sorted(fields))}")
+    hints = _hints(cls)
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints.get(name, Any)
+        key = f"{where}.{name}"
+        try:
+            kwargs[name] = _convert(value, tp, key)
+        except _Mismatch:
+            raise ConfigError(f"{key}: expected {_describe(tp)}, got {value!r}") from None
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+
+
+def config_to_dict(config) -> dict[str, Any]:
+    """Plain dict of a config dataclass (nested configs as dicts, tuples as lists)."""
+    def plain(v):
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, np.generic):
+            return v.item()
+        return v
+    return plain(config)
+
+
+def load_mapping(path) -> dict[str, Any]:
+    """A YAML or JSON file's top-level mapping (safe-loaded: no object tags, no code)."""
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: file not found") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML/JSON ({str(e).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+    return data
+
+
+class ConfigMixin:
+    """``to_dict`` / ``from_dict`` / ``load`` for a config dataclass (see the module docstring)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]):
+        return config_from_dict(cls, data)
+
+    @classmethod
+    def load(cls, path):
+        """From a YAML or JSON file."""
+        return cls.from_dict(load_mapping(path))

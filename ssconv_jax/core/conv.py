@@ -1,0 +1,186 @@
+"""Sparse convolution: gather -> matmul -> scatter-add over a rulebook's pairs.
+
+Dataflows (same result; pick with ``dataflow=``):
+
+- ``"gather_scatter"`` (default): per offset, gather the compacted input rows, one GEMM with
+  that offset's (C_in, C_out) slice, one sorted scatter-add into the output rows. Submanifold
+  rulebooks do the centre offset as a plain matmul (no gather, no scatter).
+- ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
+- ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
+  single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
+
+- ``"auto"``: ``"table"`` on submanifold rulebooks (dense neighbourhoods) and
+  ``"gather_scatter"`` on dilating ones, whose many new sites have few inputs (measured 2-3x
+  faster there than the table, forward and backward; benchmarks/README.md, pipeline_profile).
+
+Measured choices live in ``benchmarks/conv_layer.py``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from ssconv_jax.core.checks import as_irreps
+from ssconv_jax.core.rulebook import Rulebook, conv_rulebook
+from ssconv_jax.core.sparse import SparseTensor
+
+__all__ = ["DATAFLOWS", "apply_rulebook", "sparse_conv"]
+
+DATAFLOWS = ("gather_scatter", "segment_sum", "table")
+DEFAULT_DATAFLOW = "gather_scatter"
+AUTO_DATAFLOW = "auto"  # per rulebook: see the module docstring
+
+
+def _gather(x, idx):
+    """Rows x[idx] with zeros where idx is out of range (padding pairs)."""
+    return x.at[idx].get(mode="fill", fill_value=0)
+
+
+#: Bytes of one gathered block of the "table" dataflow: (rows, W * C_in) with rows chosen so
+#: the block stays in cache (about 300 rows at 27 x 64 channels in f32) instead of
+#: materialising the whole (cap_out, W * C_in) gather.
+TABLE_BLOCK_BYTES = 2**21
+
+
+def _check(features, rulebook: Rulebook, kernel):
+    """Validate shapes; return (features, kernel (W, C_in, C_out)) in their common dtype."""
+    W = rulebook.num_offsets
+    c_in, c_out = kernel.shape[-2], kernel.shape[-1]
+    kernel = kernel.reshape(W, c_in, c_out)
+    if features.shape[-1] != c_in:
+        raise ValueError(f"features has {features.shape[-1]} channels, kernel expects {c_in}")
+    if features.shape[-2] != rulebook.in_capacity:
+        raise ValueError(
+            f"features has {features.shape[-2]} rows, rulebook was built for "
+            f"{rulebook.in_capacity}"
+        )
+    dtype = jnp.result_type(features.dtype, kernel.dtype)
+    return features.astype(dtype), kernel.astype(dtype)
+
+
+def _table(rows, neighbors, kernel):
+    """out[p] = sum_o rows[neighbors[p, o]] @ kernel[o]; ``rows`` ends with a zero row that the
+    "none" entries point at (indices past the end clip onto it).
+
+    Gathers and multiplies a block of output rows (``TABLE_BLOCK_BYTES`` of gathered input) per
+    ``lax.map`` step, so the block is consumed by the GEMM while it is still in cache.
+    """
+    n_out, W = neighbors.shape
+    c_in = rows.shape[-1]
+    k2 = kernel.reshape(W * c_in, kernel.shape[-1])
+    bs = max(1, min(n_out, TABLE_BLOCK_BYTES // (W * c_in * rows.dtype.itemsize)))
+    n_blk = -(-n_out // bs)
+    nb = jnp.pad(neighbors, ((0, n_blk * bs - n_out), (0, 0)), constant_values=rows.shape[0] - 1)
+
+    def block(idx):
+        return rows.at[idx].get(mode="clip").reshape(bs, W * c_in) @ k2
+
+    out = jax.lax.map(block, nb.reshape(n_blk, bs, W))
+    return out.reshape(n_blk * bs, -1)[:n_out]
+
+
+def _table_batched(features, rulebook: Rulebook, kernel):
+    """The "table" dataflow on a stacked batch, flattened: the batch index is folded into the
+    row index (sample b's rows start at b * (cap_in + 1), its last row is zero), so one blocked
+    gather + GEMM covers the whole batch instead of a vmapped one."""
+    features, kernel = _check(features, rulebook, kernel)
+    B, n_in, c_in = features.shape
+    rows = jnp.concatenate([features, jnp.zeros((B, 1, c_in), features.dtype)], axis=1)
+    shift = (jnp.arange(B, dtype=jnp.int32) * (n_in + 1))[:, None, None]
+    nbr = jnp.minimum(rulebook.neighbors, n_in) + shift  # (B, cap_out, W), none -> zero row
+    cap_out = nbr.shape[1]
+    out = _table(rows.reshape(B * (n_in + 1), c_in), nbr.reshape(B * cap_out, -1), kernel)
+    return jnp.where(rulebook.out_mask[..., None], out.reshape(B, cap_out, -1), 0)
+
+
+@functools.partial(jax.jit, static_argnames=("dataflow",))
+def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW):
+    """Output features (cap_out, C_out) of features (cap_in, C_in) through ``rulebook``.
+
+    ``kernel`` is (W, C_in, C_out) or (s, s, s, C_in, C_out); offset o of the rulebook uses
+    kernel[o] (raster order). Rows that are not output sites come out as zeros.
+    """
+    if dataflow == AUTO_DATAFLOW:
+        dataflow = "table" if rulebook.submanifold else "gather_scatter"
+    if features.ndim == 3:  # stacked batch, shared kernel
+        if dataflow == "table":
+            return _table_batched(features, rulebook, kernel)
+        return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
+    W = rulebook.num_offsets
+    c_out = kernel.shape[-1]
+    features, kernel = _check(features, rulebook, kernel)
+    dtype = features.dtype
+    cap_out = rulebook.out_capacity
+    centre = W // 2 if rulebook.submanifold else None
+    if dataflow == "gather_scatter":
+        # lax.scan over offsets: one compiled body instead of W unrolled gathers / scatters
+        # (compile time stays flat in W; s = 5 would otherwise unroll 125 of each).
+        offsets = [o for o in range(W) if o != centre]
+        sel = jnp.asarray(offsets, jnp.int32)
+        out = features @ kernel[centre] if centre is not None else jnp.zeros((cap_out, c_out), dtype)
+
+        def step(acc, xs):
+            in_idx, out_idx, k = xs
+            y = _gather(features, in_idx) @ k
+            return acc.at[out_idx].add(y, mode="drop", indices_are_sorted=True), None
+
+        if offsets:
+            xs = (rulebook.in_idx[sel], rulebook.out_idx[sel], kernel[sel])
+            out, _ = jax.lax.scan(step, out, xs)
+    elif dataflow == "segment_sum":
+        g = _gather(features, rulebook.in_idx)  # (W, P, C_in)
+        y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)
+        seg = rulebook.out_idx.reshape(-1)
+        out = jax.ops.segment_sum(y, seg, num_segments=cap_out + 1)[:cap_out]
+        if centre is not None:  # submanifold: the centre has no pair list (the identity)
+            out = out + features @ kernel[centre]
+    elif dataflow == "table":
+        rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
+        out = _table(rows, rulebook.neighbors, kernel)
+    else:
+        raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
+    return jnp.where(rulebook.out_mask[:, None], out, 0)
+
+
+def sparse_conv(
+    st: SparseTensor,
+    kernel,
+    mode: str = "submanifold",
+    out_capacity: int | None = None,
+    *,
+    rulebook: Rulebook | None = None,
+    irreps_out=None,
+    dataflow: str = DEFAULT_DATAFLOW,
+) -> SparseTensor:
+    """Sparse convolution of ``st`` with a dense kernel (s, s, s, C_in, C_out) (DHWIO).
+
+    Equals ``lax.conv_general_dilated(st.to_dense()[None], kernel, (1, 1, 1), "SAME",
+    dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))`` at the output sites: the input's active
+    sites (``mode="submanifold"``) or every site within the kernel's reach of an active input
+    (``mode="dilating"``, at most ``out_capacity`` of them, default the input capacity).
+    Pass a prebuilt ``rulebook`` to reuse one across layers. ``irreps_out`` labels the output
+    channels (default ``C_out x 0e``). Works on a stacked batch (leading axis) as well.
+    """
+    kernel = jnp.asarray(kernel)
+    if kernel.ndim != 5 or kernel.shape[0] != kernel.shape[1] or kernel.shape[1] != kernel.shape[2]:
+        raise ValueError(f"kernel must have shape (s, s, s, C_in, C_out), got {kernel.shape}")
+    if kernel.shape[3] != st.irreps.dim:
+        raise ValueError(
+            f"kernel expects {kernel.shape[3]} input channels, st has irreps {st.irreps} "
+            f"(dim {st.irreps.dim})"
+        )
+    irreps_out = as_irreps(f"{kernel.shape[-1]}x0e" if irreps_out is None else irreps_out,
+                           "irreps_out")
+    if irreps_out.dim != kernel.shape[-1]:
+        raise ValueError(f"irreps_out {irreps_out} has dim {irreps_out.dim}, kernel outputs "
+                         f"{kernel.shape[-1]} channels")
+    if rulebook is None:
+        rulebook = conv_rulebook(st, kernel.shape[0], mode, out_capacity)
+    elif rulebook.window != kernel.shape[0]:
+        raise ValueError(f"rulebook window {rulebook.window} != kernel size {kernel.shape[0]}")
+    out = apply_rulebook(st.features, rulebook, kernel, dataflow)
+    result = rulebook.output_tensor(out, irreps_out)
+    return result.replace(overflow=result.overflow | st.overflow)

@@ -1,0 +1,310 @@
+"""Rulebooks: which input row feeds which output row through which kernel offset.
+
+Every rule has the form  x_in = stride * x_out + d - pad  for window offsets d in {0..w-1}^3:
+
+    convolution (stride 1, window s, pad (s-1)/2)   out(x) = sum_d K[d] f(x + d - c)
+                                                     (the cross-correlation of lax.conv)
+    pooling     (stride 2, window 2, pad 0)          out(x) = mean of f over the 2^3 block
+
+Output sites are either the input sites (*submanifold*) or every site whose window reaches an
+active input (*reach*: dilating convolution, pooling). Coordinates are encoded as int32 keys
+(i * Y + j) * Z + k; input keys are sorted once and each (dx, dy) column of window offsets is
+found with one ``searchsorted`` (then a walk along z). No hash map, static shapes throughout, so
+rulebooks build under ``jit``/``vmap``.
+
+The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pairs compacted to
+a static ``pair_capacity`` (padding rows point past the end and are dropped). Build it once per
+resolution level and pass it to every layer of that level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ssconv_jax.core.checks import raise_if_overflow
+from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, unique_sorted_keys
+from ssconv_jax.core.sparse import SparseTensor
+
+__all__ = [
+    "Rulebook",
+    "conv_rulebook",
+    "pool_rulebook",
+    "build_rulebook",
+    "tight_pair_capacity",
+    "window_offsets",
+]
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Rulebook:
+    """Pairs between the rows of an input and an output SparseTensor (a pytree).
+
+    Arrays (one sample; vmap adds a leading batch axis)::
+
+        neighbors  (cap_out, W) int32  input row feeding output row p via offset o; in_capacity = none
+        in_idx     (W, P) int32        per offset, input rows (in_capacity on padding)
+        out_idx    (W, P) int32        per offset, output rows, valid ones ascending (cap_out on padding)
+        counts     (W,) int32          valid pairs per offset
+        out_coords (cap_out, 3) int32, out_mask (cap_out,) bool: the output sites
+        overflow   () bool             output sites or pairs exceeded their capacity
+
+    Pair lists are compacted (valid pairs first) when ``pair_capacity`` is below the output
+    capacity; at the default full length they are the table's columns (same work, no
+    compaction cost), padding interleaved. Either way valid output rows ascend per offset.
+    ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
+    offset is the identity: convolutions do it as a plain matmul, and its pair list is left
+    empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
+    largest non-centre offset.
+    """
+
+    neighbors: jax.Array
+    in_idx: jax.Array
+    out_idx: jax.Array
+    counts: jax.Array
+    out_coords: jax.Array
+    out_mask: jax.Array
+    overflow: jax.Array
+    window: int = dataclasses.field(metadata=dict(static=True))
+    stride: int = dataclasses.field(metadata=dict(static=True))
+    pad: int = dataclasses.field(metadata=dict(static=True))
+    submanifold: bool = dataclasses.field(metadata=dict(static=True))
+    in_capacity: int = dataclasses.field(metadata=dict(static=True))
+    in_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+    out_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def out_capacity(self) -> int:
+        return self.out_coords.shape[-2]
+
+    @property
+    def pair_capacity(self) -> int:
+        return self.in_idx.shape[-1]
+
+    @property
+    def num_offsets(self) -> int:
+        return self.window**3
+
+    @property
+    def num_pairs(self) -> jax.Array:
+        """Total valid pairs, shape () (or (B,))."""
+        return jnp.sum(self.counts, axis=-1)
+
+    def output_tensor(self, features, irreps) -> SparseTensor:
+        """A SparseTensor on this rulebook's output sites with the given features."""
+        features = jnp.where(self.out_mask[..., None], features, 0)
+        return SparseTensor(
+            self.out_coords, features, self.out_mask, self.overflow, irreps, self.out_shape
+        )
+
+    def check(self) -> "Rulebook":
+        """Raise CapacityOverflowError if the overflow flag is set (outside jit)."""
+        raise_if_overflow(self.overflow, "Rulebook", force=True)
+        return self
+
+
+def window_offsets(window: int) -> np.ndarray:
+    """Offsets d in {0..window-1}^3 (window^3, 3) int32, raster order (matches DHW kernels)."""
+    r = np.arange(window)
+    return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+
+
+def _inside(coords, shape):
+    return jnp.all((coords >= 0) & (coords < jnp.asarray(shape, jnp.int32)), axis=-1)
+
+
+def _out_size(size: int, window: int, stride: int, pad: int) -> int:
+    """Output grid size: the usual floor formula, extended by one (ceil mode) where the last
+    input index would otherwise reach no output window, so that no active site is dropped."""
+    out = (size + 2 * pad - window) // stride + 1
+    if (out - 1) * stride - pad + window - 1 < size - 1:
+        out += 1
+    return max(out, 1)
+
+
+def build_rulebook(
+    coords,
+    mask,
+    spatial_shape,
+    *,
+    window: int,
+    stride: int,
+    pad: int,
+    submanifold: bool,
+    out_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> Rulebook:
+    """General rulebook for x_in = stride * x_out + d - pad (see module docstring).
+
+    coords (N, 3) int32 and mask (N,) bool of the input sites; spatial_shape their grid.
+    ``out_capacity`` (reach mode) defaults to N; ``pair_capacity`` per offset defaults to
+    min(N, out_capacity), which can never overflow (each output row has at most one input per
+    offset and vice versa). A smaller value compacts the pair lists (faster, may overflow).
+    """
+    in_shape = tuple(int(s) for s in spatial_shape)
+    if int(np.prod(in_shape, dtype=np.int64)) >= EMPTY_KEY:
+        raise ValueError(f"spatial_shape {in_shape} is too large for int32 keys")
+    if submanifold and (stride != 1 or 2 * pad != window - 1):
+        raise ValueError("submanifold rulebooks need stride 1 and a centred window")
+    # submanifold outputs are the inputs: out_capacity is irrelevant (and must not recompile)
+    out_capacity = None if submanifold else out_capacity
+    static = (in_shape, int(window), int(stride), int(pad), bool(submanifold),
+              None if out_capacity is None else int(out_capacity),
+              None if pair_capacity is None else int(pair_capacity))
+    fn = _build
+    for _ in range(coords.ndim - 2):  # stacked batch axes
+        fn = jax.vmap(fn, in_axes=(0, 0) + (None,) * 7)
+    rb = fn(jnp.asarray(coords), jnp.asarray(mask), *static)
+    raise_if_overflow(rb.overflow, "rulebook")
+    return rb
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7, 8))
+def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacity, pair_capacity):
+    n_in = coords.shape[0]
+    coords = coords.astype(jnp.int32)
+    offsets = jnp.asarray(window_offsets(window))  # (W, 3)
+    if submanifold:
+        out_shape = in_shape
+        out_coords, out_mask = coords, mask
+        out_cap = n_in
+        site_overflow = jnp.asarray(False)
+    else:
+        out_shape = tuple(_out_size(s, window, stride, pad) for s in in_shape)
+        out_cap = n_in if out_capacity is None else int(out_capacity)
+        # every output a window offset reaches from an active input: x_out = (x_in - d + pad) / s
+        num = coords[None, :, :] - offsets[:, None, :] + pad  # (W, N, 3)
+        exact = jnp.all(num % stride == 0, axis=-1)
+        cand = num // stride
+        ok = exact & _inside(cand, out_shape) & mask[None, :]
+        keys = encode_keys(cand, ok, out_shape).reshape(-1)
+        uniq, n_out = unique_sorted_keys(keys, out_cap)
+        site_overflow = n_out > out_cap
+        out_mask = uniq != EMPTY_KEY
+        out_coords = jnp.where(out_mask[:, None], decode_keys(uniq, out_shape),
+                               jnp.asarray(out_shape, jnp.int32))
+    # neighbour table: for every output row and offset, the input row (or n_in for none)
+    in_keys = encode_keys(coords, mask, in_shape)
+    order = jnp.argsort(in_keys).astype(jnp.int32)
+    sorted_keys = in_keys[order]
+    neighbors = _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad)
+    found = neighbors < n_in
+    # per-offset compaction (output rows stay ascending); one scatter of (in, out) row pairs
+    pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
+    found_t = found.T  # (W, cap_out)
+    n_w = found_t.shape[0]
+    counts = jnp.sum(found_t, axis=-1, dtype=jnp.int32)
+    if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
+        found_t = found_t.at[n_w // 2].set(False)  # gets no pair list (and cannot overflow)
+    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
+    if pcap == out_cap:
+        # lists as long as the table: compaction would only reorder them, so use the table's
+        # columns directly (padding entries interleaved, valid output rows still ascending)
+        in_idx = jnp.where(found_t, neighbors.T, n_in)
+        out_idx = jnp.where(found_t, rows, out_cap)
+    else:
+        slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
+        slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
+        w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
+        pairs = jnp.stack([neighbors.T, rows], axis=-1)  # (W, cap_out, 2)
+        buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
+        buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
+        in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
+    overflow = site_overflow | jnp.any(jnp.sum(found_t, axis=-1) > pcap)
+    return Rulebook(
+        neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
+        window, stride, pad, submanifold, n_in, in_shape, out_shape,
+    )
+
+
+def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad):
+    """Neighbour table (cap_out, window^3): input row of x_in = stride * x_out + d - pad, or n_in.
+
+    The window offsets sharing (dx, dy) query ``window`` consecutive keys k0, k0 + 1, ... (z is
+    the fastest axis of the key), so one binary search per (dx, dy) column finds the insertion
+    point of k0 and the following keys are checked by walking forward (active keys are unique):
+    window^2 searches per output row instead of window^3.
+    """
+    n_in = sorted_keys.shape[0]
+    X, Y, Z = in_shape
+    base = jnp.asarray(window_offsets(window)[::window])  # (window^2, 3), dz = 0
+    q = stride * out_coords[:, None, :] + base[None, :, :] - pad  # (cap_out, window^2, 3)
+    col_ok = out_mask[:, None] & (q[..., 0] >= 0) & (q[..., 0] < X) & (q[..., 1] >= 0) & (q[..., 1] < Y)
+    z0 = q[..., 2]
+    run_ok = col_ok & (z0 < Z) & (z0 + window > 0)
+    # invalid runs query negative keys that match nothing (active keys are >= 0)
+    k0 = jnp.where(run_ok, (q[..., 0] * Y + q[..., 1]) * Z + z0, -window - 1).astype(jnp.int32)
+    pos = jnp.searchsorted(sorted_keys, k0).astype(jnp.int32)  # insertion point of k0
+    cols = []
+    for dz in range(window):
+        p = jnp.minimum(pos, n_in - 1)
+        hit = sorted_keys[p] == k0 + dz
+        z = z0 + dz
+        ok = col_ok & (z >= 0) & (z < Z) & hit
+        cols.append(jnp.where(ok, order[p], n_in))
+        pos = pos + hit  # now the insertion point of k0 + dz + 1
+    return jnp.stack(cols, axis=-1).reshape(out_coords.shape[0], -1).astype(jnp.int32)
+
+
+def tight_pair_capacity(rulebook: Rulebook, margin: float = 1.0, multiple: int = 256) -> int:
+    """A per-offset ``pair_capacity`` that fits this (concrete) rulebook's pair lists.
+
+    The largest list (over offsets, and over samples of a stacked batch) times ``margin``,
+    rounded up to ``multiple``. Pair lists are padded to the capacity, so the default (the row
+    capacity) does up to ~2x the needed work on surface data; size with this on a few
+    representative inputs (with a margin) and pass it to ``conv_rulebook`` in the training loop.
+    A too small value is never silent: it sets the overflow flag.
+    """
+    counts = np.asarray(rulebook.counts)
+    if rulebook.submanifold:  # the centre has no pair list
+        counts = np.delete(counts, rulebook.num_offsets // 2, axis=-1)
+    need = int(np.ceil(int(counts.max(initial=0)) * float(margin)))
+    return max(multiple, -(-need // multiple) * multiple)
+
+
+def conv_rulebook(
+    st: SparseTensor,
+    kernel_size: int = 3,
+    mode: str = "submanifold",
+    out_capacity: int | None = None,
+    pair_capacity: int | None = None,
+) -> Rulebook:
+    """Rulebook of a stride-1 convolution with an s^3 kernel ("submanifold" or "dilating").
+
+    Dilating output sites are all sites within the kernel's reach of an active input,
+    deduplicated into ``out_capacity`` rows (default: the input capacity).
+    """
+    if mode not in ("submanifold", "dilating"):
+        raise ValueError(f"mode must be 'submanifold' or 'dilating', got {mode!r}")
+    if kernel_size % 2 != 1:
+        raise ValueError(f"kernel_size must be odd, got {kernel_size}")
+    return build_rulebook(
+        st.coords, st.mask, st.spatial_shape, window=kernel_size, stride=1,
+        pad=(kernel_size - 1) // 2, submanifold=mode == "submanifold",
+        out_capacity=out_capacity, pair_capacity=pair_capacity,
+    )
+
+
+def pool_rulebook(
+    st: SparseTensor,
+    window: int = 2,
+    stride: int = 2,
+    pad: int = 0,
+    out_capacity: int | None = None,
+) -> Rulebook:
+    """Rulebook of a pooling window (default 2^3, stride 2).
+
+    The output grid has the usual floor size, one larger where an odd size would otherwise
+    leave the last input row unpooled (no site is ever dropped). The 2^3 / stride 2 window
+    keeps exact equivariance under the 24 grid rotations when the grid size is even (odd
+    sizes break the symmetry of the blocks); the original's 3^3 / stride 2 / pad 1 window is
+    available with window=3, pad=1.
+    """
+    return build_rulebook(
+        st.coords, st.mask, st.spatial_shape, window=window, stride=stride, pad=pad,
+        submanifold=False, out_capacity=out_capacity,
+    )

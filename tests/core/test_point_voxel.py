@@ -1,0 +1,163 @@
+"""Voxelisation, Tensor-to-Point interpolation and Feature-Steering against independent checks."""
+
+import e3nn_jax as e3nn
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from ssconv_jax.core.equivariance import grid_rotations, rotate_sparse
+from ssconv_jax.core.point_voxel import point_features, tensor_to_point, trilinear_interpolate, voxelize
+from ssconv_jax.core.sparse import SparseTensor
+from ssconv_jax.models.backbones import Backbone
+from ssconv_jax.models.steering import FeatureSteering
+from tests.pose_helpers import TINY_SPEC, surface_cloud
+
+_vox = jax.jit(voxelize, static_argnames=("voxel_size", "spatial_shape", "capacity", "irreps"))
+
+
+def test_voxelize_matches_numpy():
+    rng = np.random.default_rng(0)
+    pts = (rng.normal(size=(300, 3)) * 0.04).astype(np.float32)
+    pts[:5] += 1.0  # far outside a 16^3 grid of 1 cm voxels
+    feats = rng.normal(size=(300, 2)).astype(np.float32)
+    valid = np.ones(300, bool)
+    valid[-7:] = False
+    vg = _vox(pts, feats, valid, voxel_size=0.01, spatial_shape=(16, 16, 16))
+    origin = np.asarray(vg.origin)
+    centroid = pts[valid].mean(0)
+    np.testing.assert_allclose(origin, centroid - 0.08, atol=1e-6)
+    idx = np.floor((pts - origin) / 0.01).astype(int)
+    ok = valid & np.all((idx >= 0) & (idx < 16), axis=1)
+    assert int(vg.n_dropped) == int((valid & ~ok).sum()) >= 5
+    uniq = np.unique(idx[ok], axis=0)
+    st = vg.st
+    assert int(st.num_active) == len(uniq)
+    coords = np.asarray(st.coords)[np.asarray(st.mask)]
+    assert {tuple(c) for c in coords} == {tuple(c) for c in uniq}
+    row = np.asarray(vg.point_row)
+    assert np.all(row[~ok] == -1)
+    np.testing.assert_array_equal(np.asarray(st.coords)[row[ok]], idx[ok])
+    for r in range(int(st.num_active)):
+        np.testing.assert_allclose(np.asarray(st.features)[r], feats[ok & (row == r)].mean(0), atol=1e-5)
+    # a capacity below the occupied voxels raises eagerly and is a flag under jit
+    small = _vox(pts, feats, valid, voxel_size=0.01, spatial_shape=(16, 16, 16), capacity=8)
+    assert bool(small.st.overflow)
+
+
+def test_voxelize_bad_input():
+    with pytest.raises(ValueError, match="points"):
+        voxelize(np.zeros((4, 2)), np.zeros((4, 1)), np.ones(4, bool), 0.01)
+    with pytest.raises(ValueError, match="voxel_size"):
+        voxelize(np.zeros((4, 3)), np.zeros((4, 1)), np.ones(4, bool), 0.0)
+    with pytest.raises(ValueError, match="features"):
+        voxelize(np.zeros((4, 3)), np.zeros((3, 1)), np.ones(4, bool), 0.01)
+
+
+def test_trilinear_equals_dense_interpolation_on_a_full_grid():
+    rng = np.random.default_rng(1)
+    grid = rng.normal(size=(5, 6, 7, 2)).astype(np.float32)
+    st = SparseTensor.from_dense(grid + 100.0, capacity=5 * 6 * 7)  # every site active
+    st = st.with_features(st.features - 100.0)
+    # points whose 8 surrounding centres all lie inside the grid
+    g = rng.uniform([0.5, 0.5, 0.5], [4.5, 5.5, 6.5], size=(50, 3)).astype(np.float32)
+    ours, wsum = trilinear_interpolate(st, jnp.asarray(g))
+    ref = np.stack([map_coordinates(grid[..., c], (g - 0.5).T, order=1) for c in range(2)], -1)
+    np.testing.assert_allclose(np.asarray(ours), ref, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(wsum), 1.0, atol=1e-5)
+
+
+def test_trilinear_renormalises_over_active_sites_and_commutes_with_grid_rotations():
+    rng = np.random.default_rng(2)
+    irreps = e3nn.Irreps("2x0e + 1x1o + 1x2e")
+    coords = np.unique(rng.integers(0, 8, size=(40, 3)), axis=0)
+    feats = rng.normal(size=(len(coords), irreps.dim)).astype(np.float32)
+    st = SparseTensor.from_coords(coords, feats, (8, 8, 8), irreps, capacity=64)
+    # each query sits inside an active voxel, so its weights never vanish
+    g = coords[:20] + rng.uniform(0.05, 0.95, size=(20, 3))
+    f, wsum = trilinear_interpolate(st, jnp.asarray(g, jnp.float32))
+    assert np.all(np.asarray(wsum) >= 0.125 - 1e-6)
+    for R in grid_rotations()[1:6]:
+        rst = rotate_sparse(st, R)
+        gr = (g - 4.0) @ R.T + 4.0  # rotate about the grid centre
+        fr, _ = trilinear_interpolate(rst, jnp.asarray(gr, jnp.float32))
+        D = np.asarray(irreps.D_from_matrix(jnp.asarray(R, jnp.float32)))
+        np.testing.assert_allclose(np.asarray(fr), np.asarray(f) @ D.T, atol=1e-5)
+
+
+class _SteerProbe(nn.Module):
+    """Backbone -> Tensor-to-Point -> Feature-Steering, as in InstancePoseNet."""
+
+    @nn.compact
+    def __call__(self, points, rgb, R, t):
+        valid = jnp.ones(points.shape[:2], bool)
+        vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, 0.02, (16, 16, 16)))(
+            points, point_features(rgb, valid), valid)
+        levels = Backbone(TINY_SPEC, dropout=0.0, name="backbone")(vg.st, train=False)
+        sizes = [0.02 * s for s in TINY_SPEC.level_strides()]
+        feats = [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point([st], p, o, [vs], v))(
+            st, points, vg.origin, valid) for st, vs in zip(levels, sizes, strict=True)]
+        shapes = [(16 // s,) * 3 for s in TINY_SPEC.level_strides()]
+        steer = FeatureSteering([str(x.irreps) for x in levels], sizes, shapes, [96] * 3, [400, 216, 64],
+                                dropout=0.0, name="steering")
+        return steer(feats, points, valid, R, t, train=False)[1]
+
+
+def test_steering_a_posed_input_gives_the_features_of_the_input():
+    pts, rgb = surface_cloud(5, center=(0.0, 0.0, 0.0))
+    pts, rgb = pts[None], rgb[None]
+    probe = _SteerProbe()
+    eye = jnp.eye(3)[None]
+    zero = jnp.zeros((1, 3))
+    variables = probe.init(jax.random.PRNGKey(0), pts, rgb, eye, zero)
+    run = jax.jit(probe.apply)
+    base = np.asarray(run(variables, pts, rgb, eye, zero))
+    t = jnp.asarray([[0.25, -0.125, 0.75]])  # exactly representable offsets
+    worst = 0.0
+    for Q in grid_rotations()[1:]:
+        Q = jnp.asarray(Q, jnp.float32)
+        posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
+        out = np.asarray(run(variables, posed, rgb, Q[None], t))
+        worst = max(worst, float(np.abs(out - base).max()))
+    assert worst < 1e-4 * max(1.0, np.abs(base).max()), worst
+    # continuous rotations: approximate (the voxel grid is not rotation invariant); reported
+    errs = []
+    for Q in e3nn.rand_matrix(jax.random.PRNGKey(1), (4,)):
+        posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
+        out = np.asarray(run(variables, posed, rgb, Q[None], t))
+        errs.append(np.linalg.norm(out - base) / np.linalg.norm(base))
+    print(f"steering, continuous rotations: relative error {np.mean(errs):.3f} (mean of 4)")
+    assert np.mean(errs) < 1.0  # same order as the features, not garbage
+    # and the check is sensitive: steering with the wrong pose breaks the equality
+    Q = jnp.asarray(grid_rotations()[3], jnp.float32)
+    posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
+    wrong = np.asarray(run(variables, posed, rgb, eye, t))
+    assert np.abs(wrong - base).max() > 1e-2
+
+
+def test_nearest3_matches_brute_force_knn_and_commutes_with_grid_rotations():
+    from ssconv_jax.core.point_voxel import nearest3_interpolate
+
+    rng = np.random.default_rng(4)
+    irreps = e3nn.Irreps("1x0e + 1x1o")
+    coords = np.unique(rng.integers(0, 8, size=(150, 3)), axis=0)  # dense: neighbours are close
+    feats = rng.normal(size=(len(coords), irreps.dim)).astype(np.float32)
+    st = SparseTensor.from_coords(coords, feats, (8, 8, 8), irreps, capacity=len(coords))
+    g = (coords[:30] + rng.uniform(0.05, 0.95, size=(30, 3))).astype(np.float32)
+    ours, used = nearest3_interpolate(st, jnp.asarray(g))
+    d = np.linalg.norm(coords[None] + 0.5 - g[:, None], axis=-1)
+    for i in range(len(g)):
+        nn3 = np.argsort(d[i])[:3]
+        if d[i, nn3[-1]] > 1.5:  # outside the searched 3^3 block: not comparable
+            continue
+        w = 1.0 / d[i, nn3]
+        np.testing.assert_allclose(np.asarray(ours)[i], (w / w.sum()) @ feats[nn3], atol=1e-5)
+    base = np.floor(g).astype(int)
+    in_block = np.all(np.abs(coords[None] - base[:, None]) <= 1, axis=-1).sum(1)
+    np.testing.assert_array_equal(np.asarray(used), np.minimum(in_block, 3))
+    for R in grid_rotations()[1:4]:
+        fr, _ = nearest3_interpolate(rotate_sparse(st, R), jnp.asarray((g - 4.0) @ R.T + 4.0))
+        D = np.asarray(irreps.D_from_matrix(jnp.asarray(R, jnp.float32)))
+        np.testing.assert_allclose(np.asarray(fr), np.asarray(ours) @ D.T, atol=1e-5)

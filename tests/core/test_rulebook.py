@@ -1,0 +1,111 @@
+"""Rulebooks checked against brute force: every (output, input, offset) pair, and pooling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import FULL, dense_conv, random_sparse
+
+import ssconv_jax as sj
+from ssconv_jax.core.rulebook import window_offsets
+
+
+def _brute_pairs(out_coords, out_mask, in_coords, in_mask, window, stride, pad):
+    """{(out row, offset index) -> in row} by direct search."""
+    offsets = window_offsets(window)
+    where = {tuple(c): i for i, c in enumerate(np.asarray(in_coords)) if in_mask[i]}
+    pairs = {}
+    for p, c in enumerate(np.asarray(out_coords)):
+        if not out_mask[p]:
+            continue
+        for o, d in enumerate(offsets):
+            q = where.get(tuple(stride * c + d - pad))
+            if q is not None:
+                pairs[(p, o)] = q
+    return pairs
+
+
+def _rulebook_pairs(rb):
+    table = {}
+    nb = np.asarray(rb.neighbors)
+    for p, o in zip(*np.nonzero(nb < rb.in_capacity), strict=True):
+        table[(int(p), int(o))] = int(nb[p, o])
+    lists = {}
+    for o in range(rb.num_offsets):
+        ins, outs = np.asarray(rb.in_idx[o]), np.asarray(rb.out_idx[o])
+        valid = outs < rb.out_capacity
+        assert np.all(np.diff(outs[valid]) > 0), "output rows must be ascending per offset"
+        assert np.all(ins[~valid] == rb.in_capacity)
+        for q, p in zip(ins[valid], outs[valid], strict=True):
+            lists[(int(p), o)] = int(q)
+    return table, lists
+
+
+@pytest.mark.parametrize("mode,window,stride,pad", [
+    ("submanifold", 3, 1, 1), ("submanifold", 5, 1, 2), ("dilating", 3, 1, 1),
+    ("pool", 2, 2, 0), ("pool", 3, 2, 1),
+])
+def test_rulebook_equals_brute_force(mode, window, stride, pad):
+    st, _ = random_sparse("1x0e", density=0.25, seed=window + stride)
+    if mode == "pool":
+        rb = sj.pool_rulebook(st, window, stride, pad)
+    else:
+        rb = sj.conv_rulebook(st, window, mode, FULL)
+    m_in, m_out = np.asarray(st.mask), np.asarray(rb.out_mask)
+    ref = _brute_pairs(rb.out_coords, m_out, st.coords, m_in, window, stride, pad)
+    table, lists = _rulebook_pairs(rb)
+    assert table == ref
+    if rb.submanifold:  # the identity centre has no pair list but is counted
+        centre = rb.num_offsets // 2
+        assert all(o != centre for _, o in lists)
+        ref = {k: v for k, v in ref.items() if k[1] != centre}
+    assert lists == ref
+    assert int(rb.num_pairs) == len(table)
+    assert not bool(rb.overflow)
+    # every active input reaches an output (nothing dropped)
+    assert {q for q in table.values()} == set(np.nonzero(m_in)[0].tolist())
+
+
+def test_tight_pair_capacity_for_submanifold():
+    st, x = random_sparse("2x0e", density=0.25, seed=11)
+    rb = sj.conv_rulebook(st)
+    centre = 13
+    largest = int(np.max(np.delete(np.asarray(rb.counts), centre)))
+    assert largest < int(st.num_active)  # the centre (identity) is the largest list
+    assert sj.tight_pair_capacity(rb, multiple=1) == largest
+    assert sj.tight_pair_capacity(rb, margin=1.5, multiple=8) % 8 == 0
+    tight = sj.conv_rulebook(st, pair_capacity=largest)
+    assert tight.pair_capacity == largest and not bool(tight.overflow)
+    K = np.random.default_rng(0).normal(size=(3, 3, 3, 2, 2)).astype(np.float32)
+    ref = dense_conv(x, K) * (np.abs(x).sum(-1, keepdims=True) > 0)
+    for df in sj.DATAFLOWS:
+        y = sj.sparse_conv(st, K, rulebook=tight, dataflow=df)
+        np.testing.assert_allclose(y.to_dense(), ref, atol=2e-5)
+    with pytest.raises(sj.CapacityOverflowError):
+        sj.conv_rulebook(st, pair_capacity=largest - 1)
+
+
+def test_stacked_rulebook_equals_per_sample():
+    sts = [random_sparse("1x0e", seed=s)[0] for s in (1, 2)]
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *sts)
+    rb = sj.conv_rulebook(batch, 3, "dilating", FULL)
+    for i, s in enumerate(sts):
+        one = sj.conv_rulebook(s, 3, "dilating", FULL)
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(rb), strict=True):
+            np.testing.assert_array_equal(a, b[i])
+
+
+def test_pool_3x3_stride2_matches_dense_and_large_grid_keys():
+    st, x = random_sparse("2x0e", seed=4)
+    y = sj.avg_pool(st, window=3, stride=2, rulebook=sj.pool_rulebook(st, 3, 2, 1))
+    ref = jax.lax.reduce_window(x, 0.0, jax.lax.add, (3, 3, 3, 1), (2, 2, 2, 1),
+                                ((1, 1), (1, 1), (1, 1), (0, 0))) / 27
+    np.testing.assert_allclose(y.to_dense(), ref, atol=1e-6)
+    # a 1000^3 grid still fits int32 keys; neighbours are found across the whole range
+    coords = np.array([[0, 0, 0], [999, 999, 998], [999, 999, 999], [500, 0, 999]])
+    big = sj.SparseTensor.from_coords(coords, np.ones((4, 1), np.float32), (1000,) * 3)
+    rb = sj.conv_rulebook(big)
+    assert int(rb.num_pairs) == 4 + 2
+    with pytest.raises(ValueError, match="too large"):
+        sj.conv_rulebook(sj.SparseTensor.from_coords(coords, np.ones((4, 1), np.float32), (2000,) * 3))
+

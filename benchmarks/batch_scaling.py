@@ -62,7 +62,8 @@ def main() -> None:
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
     from ssconv_jax.pipelines.instance_run import load_split
-    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, add_model_inputs, default_capacities
+    from ssconv_jax.pipelines.instance_task import MODEL_KEYS
+    from ssconv_jax.pipelines.scaffold import add_model_inputs, fill_capacities
 
     gpu = jax.devices()[0].platform != "cpu"
     mode_name = "full" if args.full or (gpu and not args.quick) else "quick"
@@ -86,7 +87,7 @@ def main() -> None:
     for name in nets:
         base = InstancePoseConfig(object_ids=objects, backbone=name, head="mlp", two_stage=False,
                                   **mode["model"])
-        base = default_capacities(base, test_s)
+        base = fill_capacities(base, test_s)
         alive = {"st": True, "ss": True}
         curves = {v: [] for v in alive}
         models = {}

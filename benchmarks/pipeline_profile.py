@@ -1,6 +1,6 @@
 """Issue 6 profile: where the time of the instance pipeline goes (inference and a training step).
 
-The network is the demo's (PRESETS["cpu"]: Plain12, 256 points, 32^3 grid of 1 cm, MLP head,
+The network is the demo's (presets.instance_cpu(): Plain12, 256 points, 32^3 grid of 1 cm, MLP head,
 two stages, steering of levels 0 and 1; ``--full``: the GPU preset's 1024 points on 64^3) with
 capacities measured on the synthetic LineMOD-style clouds (plain12_table.py's data). Every
 component is its own jitted function at the real shapes, fed with the real intermediate values
@@ -74,28 +74,25 @@ def main() -> None:
     from ssconv_jax.core.rulebook import conv_rulebook, pool_rulebook
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.heads import HEADS
-    from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+    from ssconv_jax.models.instance import InstancePoseNet
     from ssconv_jax.models.steering import FeatureSteering
-    from ssconv_jax.pipelines.instance_run import PRESETS, load_split
-    from ssconv_jax.pipelines.instance_task import (
-        MODEL_KEYS,
-        add_model_inputs,
-        default_capacities,
-        instance_task,
-    )
-    from ssconv_jax.training.trainer import TrainConfig, Trainer
+    from ssconv_jax.pipelines.instance_run import load_split
+    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, instance_task
+    from ssconv_jax.pipelines.presets import instance_cpu, instance_gpu
+    from ssconv_jax.pipelines.scaffold import add_model_inputs, fill_capacities
+    from ssconv_jax.training.config import TrainConfig
+    from ssconv_jax.training.loop import Trainer
 
     mode_name = "full" if args.full else "quick"
-    preset = PRESETS["gpu" if args.full else "cpu"]
-    model_kw = dict(preset["run"]["model"], **MODES[mode_name]["model"])
-    batch_size = args.batch or preset["run"]["train"]["batch_size"]
+    preset = (instance_gpu if args.full else instance_cpu)().run
+    batch_size = args.batch or preset.train.batch_size
     data = ensure_data(os.path.join(args.work, f"data_{mode_name}"), MODES[mode_name]["synth"])
     objects = MODES[mode_name]["synth"]["objects"]
     samples = load_split(data, "train", objects, progress=False)
-    cfg = InstancePoseConfig(object_ids=objects, **model_kw)
+    cfg = dataclasses.replace(preset.model, object_ids=objects, **MODES[mode_name]["model"])
     if args.dataflow:
         cfg = dataclasses.replace(cfg, dataflow=args.dataflow)
-    cfg = default_capacities(cfg, samples)
+    cfg = fill_capacities(cfg, samples)
     rng = np.random.default_rng(0)
     b = add_model_inputs(collate([make_example(samples[i], rng, cfg.n_points, 256)
                                   for i in range(batch_size)]), objects)

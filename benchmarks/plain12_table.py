@@ -134,8 +134,9 @@ def main() -> None:
         load_split,
         train_instance,
     )
-    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, add_model_inputs, eval_apply
-    from ssconv_jax.training.trainer import read_log
+    from ssconv_jax.pipelines.instance_task import MODEL_KEYS, eval_apply
+    from ssconv_jax.pipelines.scaffold import add_model_inputs
+    from ssconv_jax.training.run_files import read_log
 
     gpu = jax.devices()[0].platform != "cpu"
     mode_name = "full" if args.full or (gpu and not args.quick) else "quick"

@@ -334,7 +334,7 @@ from ssconv_jax.pipelines.instance_run import (
     load_split,
     train_instance,
 )
-from ssconv_jax.training.trainer import read_log
+from ssconv_jax.training.run_files import read_log
 
 warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm without ipywidgets
 work = Path(tempfile.mkdtemp(prefix="ssconv_nb3_"))

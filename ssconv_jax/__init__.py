@@ -2,8 +2,8 @@
 
 The functional core (sparse tensors, rulebooks, steerable bases, sparse convolution, norm,
 gate, pooling, equivariance checks) is importable from here; Flax modules live in
-``ssconv_jax.nn``, data tools in ``ssconv_jax.data``, metrics in ``ssconv_jax.metrics.pose`` (instance
-level) and ``ssconv_jax.metrics.category`` (NOCS category level, tracking).
+``ssconv_jax.nn``, data tools in ``ssconv_jax.data``, metrics in ``ssconv_jax.metrics`` (instance level:
+``pose``, ``instance_eval``; NOCS category level: ``iou3d``, ``nocs_map``; ``tracking``).
 
 Names are loaded on first use (PEP 562), so ``import ssconv_jax.data...`` and the CLI do not pay
 for importing jax and e3nn-jax until they need them.
@@ -52,17 +52,19 @@ _EXPORTS = {
     "voxelize": "core.point_voxel",
     "point_matching_loss": "training.losses",
     "evaluate_predictor": "metrics.instance_eval",
-    "NonFiniteLossError": "training.trainer",
-    "TrainConfig": "training.trainer",
-    "TrainState": "training.trainer",
-    "TrainTask": "training.trainer",
-    "Trainer": "training.trainer",
-    "init_train_state": "training.trainer",
-    "latest_step": "training.trainer",
-    "load_run_config": "training.trainer",
-    "plot_log": "training.trainer",
-    "restore_checkpoint": "training.trainer",
-    "save_checkpoint": "training.trainer",
+    "NonFiniteLossError": "training.loop",
+    "TrainingInterrupted": "training.loop",
+    "Trainer": "training.loop",
+    "TrainConfig": "training.config",
+    "TrainState": "training.state",
+    "TrainTask": "training.state",
+    "init_train_state": "training.state",
+    "train_step": "training.state",
+    "latest_step": "training.checkpoints",
+    "restore_checkpoint": "training.checkpoints",
+    "save_checkpoint": "training.checkpoints",
+    "load_run_config": "training.run_files",
+    "plot_log": "training.run_files",
 }
 
 __all__ = sorted(_EXPORTS)

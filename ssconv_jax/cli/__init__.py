@@ -1,40 +1,134 @@
 """The ``ssconv-jax`` command.
 
-Each subcommand lives next to the library code it drives and registers itself through an
-``add_*_parser(subparsers)`` function; this file only wires them together, so that importing the
-CLI stays cheap (heavy imports happen inside the subcommand functions).
+Each subcommand module (``selftest``, ``synth``, ``config``, ``tasks``) registers its parsers
+through an ``add_*_parser(subparsers)`` function; this file wires them together and turns
+failures into exit statuses (:mod:`ssconv_jax.cli.errors`): a user error prints one line and
+exits 2 (``--debug``: the traceback instead), Ctrl-C exits 130, a bug prints its traceback.
+
+Importing the CLI and ``ssconv-jax --help`` stay cheap: the command functions import the heavy
+modules (jax, the pipelines) when they run. This package is the only place where imports sit
+inside functions.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import sys
+import traceback
+
+from ssconv_jax import __version__
+from ssconv_jax.cli.config import add_config_parser
+from ssconv_jax.cli.errors import EXIT_INTERRUPTED, UsageError, exit_code, one_line
+from ssconv_jax.cli.selftest import add_selftest_parser
+from ssconv_jax.cli.synth import add_synth_parser
+from ssconv_jax.cli.tasks import add_task_parsers
+
+__all__ = ["ParseError", "build_parser", "main", "version_text"]
+
+PROG = "ssconv-jax"
+
+
+class ParseError(UsageError):
+    """An argparse error; ``prog`` is the (sub)command whose arguments were wrong."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+
+
+class _Parser(argparse.ArgumentParser):
+    """Raises :class:`ParseError` instead of printing the usage and exiting, so that every error
+    ends in the same one line (subparsers inherit the class)."""
+
+    def error(self, message: str):
+        raise ParseError(self.prog, f"{message} (see `{self.prog} --help`)")
+
+
+def _package_version(name: str) -> str:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def version_text() -> str:
+    """``ssconv-jax <version> (jax ..., jaxlib ..., flax ...)``, read from the installed package
+    metadata (jax itself is not imported)."""
+    deps = ", ".join(f"{n} {_package_version(n)}" for n in ("jax", "jaxlib", "flax"))
+    return f"{PROG} {__version__} ({deps})"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: like argparse's, but the text is built only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="ssconv-jax",
-        description="Sparse Steerable Convolutions in JAX: self-checks, data, training.",
+    parser = _Parser(
+        prog=PROG,
+        description="Sparse Steerable Convolutions in JAX: self-checks, synthetic data, and\n"
+                    "training / evaluating / applying the pose networks (instance, category,\n"
+                    "tracking). `ssconv-jax COMMAND --help` describes each command.",
+        epilog="examples:\n  ssconv-jax selftest\n  ssconv-jax demo --task category\n"
+               "  ssconv-jax train --help",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
-    from ssconv_jax.pipelines.selftest import add_selftest_parser
-
+    parser.add_argument("--version", action=_VersionAction,
+                        help="print the versions of ssconv-jax, jax and flax and exit")
+    parser.add_argument("--debug", action="store_true",
+                        help="on an error, print the full traceback instead of one line")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                title="commands", help="one of:")
     add_selftest_parser(sub)
-    try:
-        from ssconv_jax.cli.synth import add_synth_parser
-    except ImportError:  # data subpackage not installed in this build
-        pass
-    else:
-        add_synth_parser(sub)
-    from ssconv_jax.cli.tasks import add_instance_parsers
-
-    add_instance_parsers(sub)
+    add_synth_parser(sub)
+    add_task_parsers(sub)
+    add_config_parser(sub)
+    for p in sub.choices.values():  # `ssconv-jax train ... --debug` works too
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="on an error, print the full traceback instead of one line")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    """Run ``ssconv-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    0: done; 1: a check failed (selftest) or a bug (its exception propagates); 2: a user error
+    (one line on stderr: ``ssconv-jax <command>: error: <message>``); 130: interrupted (Ctrl-C).
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv  # until parsing has succeeded
+    prog = PROG
+    try:
+        args, extra = build_parser().parse_known_args(argv)
+        prog, debug = f"{PROG} {args.command}", args.debug
+        if extra:  # argparse would blame the top-level parser for a subcommand's extra arguments
+            raise ParseError(prog, f"unrecognized arguments: {' '.join(extra)} (see `{prog} --help`)")
+        return int(args.func(args) or 0)
+    except (Exception, KeyboardInterrupt) as exc:
+        code = exit_code(exc)
+        if code is None:  # a bug: Python prints the traceback, exit status 1
+            raise
+        if debug:
+            traceback.print_exc()
+        else:
+            print(_message(exc, exc.prog if isinstance(exc, ParseError) else prog, code),
+                  file=sys.stderr)
+        return code
+
+
+def _message(exc: BaseException, prog: str, code: int) -> str:
+    if code == EXIT_INTERRUPTED:  # TrainingInterrupted says where the checkpoint is
+        text = one_line(exc) if str(exc) else ""
+        return f"{prog}: {text}" if text.startswith("interrupted") else \
+            f"{prog}: interrupted" + (f": {text}" if text else "")
+    return f"{prog}: error: {one_line(exc)}"
 
 
 if __name__ == "__main__":

@@ -6,19 +6,14 @@ from __future__ import annotations
 import argparse
 import json
 
-
-def _ids(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated object ids, got {text!r}")\
-            from None
+from ssconv_jax.cli.args import add_command, object_ids
+from ssconv_jax.cli.errors import UsageError
 
 
 def add_synth_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``synth`` on an argparse subparsers object."""
-    p = subparsers.add_parser(
-        "synth",
+    p = add_command(
+        subparsers, "synth", func=run_synth,
         help="render a synthetic RGB-D dataset in the BOP (LineMOD) or NOCS (REAL275) layout",
         description="Render procedural objects by ray casting (depth noise, missing pixels, "
                     "occluders, distractors). Default (--layout bop): instance-level frames in "
@@ -27,30 +22,31 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
                     "camera, can, laptop, mug; shapes varied per instance, held-out test "
                     "instances), each a video of a smoothly moving camera, in the NOCS real "
                     "layout: real/{train,test}/scene_<N>/, obj_models/, synth_info.json.",
-    )
+        examples="  ssconv-jax synth data_synth/lm --n-train 50 --n-test 20 --objects 2,4,8\n"
+                 "  ssconv-jax synth data/nocs --layout nocs --train-scenes 30 --test-scenes 6 "
+                 "--frames 16\n")
     p.add_argument("out_dir", help="dataset root to write")
     p.add_argument("--layout", choices=("bop", "nocs"), default="bop",
                    help="bop (instance level, default) or nocs (category level, videos)")
     bop = p.add_argument_group("bop layout")
     bop.add_argument("--n-train", type=int, default=None, help="train frames per object (50)")
     bop.add_argument("--n-test", type=int, default=None, help="test frames per object (20)")
-    bop.add_argument("--objects", type=_ids, default=None,
+    bop.add_argument("--objects", type=object_ids, default=None, metavar="IDS",
                      help="comma-separated object ids (default: all 12)")
     bop.add_argument("--depth-scale", type=float, default=None, help="mm per depth unit (1.0)")
     nocs = p.add_argument_group("nocs layout")
     nocs.add_argument("--train-scenes", type=int, default=None, help="train videos (10)")
     nocs.add_argument("--test-scenes", type=int, default=None, help="test videos (4)")
     nocs.add_argument("--frames", type=int, default=None, help="frames per video (30)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the scenes (default 0)")
+    p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
     p.add_argument("--backend", choices=("auto", "numpy", "embree"), default="auto",
                    help="ray caster (auto = numpy; embree needs embreex, same results)")
     p.add_argument("--workers", type=int, default=1, help="rendering processes (1)")
     p.add_argument("--clean", action="store_true",
                    help="no clutter/distractors, no depth degradation, fixed lighting")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run_synth)
     return p
 
 
@@ -69,7 +65,7 @@ def _layout_options(args) -> dict:
         given = [k for k in options if getattr(args, k) is not None]  # argparse default: None
         if given:
             flags = ", ".join("--" + k.replace("_", "-") for k in given)
-            raise SystemExit(f"ssconv-jax synth: {flags} only apply to --layout {layout} "
+            raise UsageError(f"{flags} only apply to --layout {layout} "
                              f"(this run writes --layout {args.layout})")
     return {k: d if getattr(args, k) is None else getattr(args, k)
             for k, d in _LAYOUT_OPTIONS[args.layout].items()}

@@ -12,6 +12,7 @@ import trimesh
 import yaml
 from PIL import Image
 
+from ssconv_jax.common.jsonio import int_keys
 from ssconv_jax.data.io.errors import DatasetFormatError
 
 
@@ -124,6 +125,18 @@ def read_json(path: str):
             return json.load(fh)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetFormatError(path, f"invalid JSON: {exc}") from exc
+
+
+def int_keyed(d, path: str, what: str) -> dict[int, object]:
+    """A JSON / YAML mapping keyed by integers (as JSON stores them: strings) as {int: value},
+    via :func:`ssconv_jax.common.jsonio.int_keys`; :class:`DatasetFormatError` naming ``path``
+    and ``what`` (e.g. "scene_gt") when it is not a mapping or a key is not an integer."""
+    if not isinstance(d, dict):
+        raise DatasetFormatError(path, f"{what}: expected a mapping, got {type(d).__name__}")
+    try:
+        return int_keys(d)
+    except (TypeError, ValueError) as exc:  # int("abc"): the message quotes the key
+        raise DatasetFormatError(path, f"{what}: a key is not an integer ({exc})") from None
 
 
 def read_yaml(path: str):

@@ -14,7 +14,6 @@ when the error is strictly below ``k * diameter``, accuracy per object and their
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
+from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.batching import BatchIterator
 from ssconv_jax.data.sample import EmptySampleError, check_choice
 from ssconv_jax.metrics import pose as metrics
@@ -98,8 +98,7 @@ class EvalResult:
                 for r in self.rows]
         doc = {"summary": self.summary(), "table": self.table, "rows": rows,
                "skipped": [list(s) for s in self.skipped]}
-        with open(path, "w") as fh:
-            json.dump(_json_ready(doc), fh, indent=1, allow_nan=False)
+        write_json(path, doc, indent=1)
 
     def write_bop_csv(self, path: str | os.PathLike) -> None:
         """BOP results CSV (:func:`ssconv_jax.metrics.pose.write_bop_csv`): one line per predicted
@@ -116,20 +115,6 @@ class EvalResult:
              "score": r["score"], "R": r["R"], "t": r["t"],
              "time": per_image[(r["scene_id"], r["im_id"])]}
             for r in self.rows if r["predicted"]])
-
-
-def _json_ready(x):
-    if isinstance(x, Mapping):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
 
 
 def _as_sequence(samples_or_dataset):

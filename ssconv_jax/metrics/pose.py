@@ -64,10 +64,27 @@ def add_or_adds(R_est, t_est, R_gt, t_gt, model_points, symmetric) -> np.ndarray
     return np.where(sym, adds, add)
 
 
-def rotation_error_deg(R_est, R_gt) -> np.ndarray:
-    """Geodesic angle (degrees) arccos((tr(R R*^T) - 1) / 2), the cosine clamped to [-1, 1]."""
-    tr = np.einsum("...ij,...ij->...", np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64))
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+def rotation_error_deg(R_est, R_gt, symmetric=False) -> np.ndarray:
+    """Rotation error in degrees, with the continuous-symmetry rule.
+
+    Args:
+        R_est, R_gt: (..., 3, 3) rotations (broadcast against each other).
+        symmetric: bool or (...) bool: True for an object with a continuous symmetry about its
+            model y axis (NOCS convention: bottle, bowl, can; mug without visible handle).
+
+    Returns: (...) float64: the geodesic angle arccos((tr(R R*^T) - 1) / 2), or where
+    ``symmetric`` the angle between the rotated y axes ``R[:, 1]`` and ``R*[:, 1]`` (a rotation
+    about y is no error). Cosines are clamped to [-1, 1].
+    """
+    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
+    tr = np.einsum("...ij,...ij->...", R_est, R_gt)
+    full = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    sym = np.asarray(symmetric, dtype=bool)
+    if not sym.any():
+        return full
+    y_est, y_gt = R_est[..., :, 1], R_gt[..., :, 1]
+    cos_y = np.sum(y_est * y_gt, -1) / (np.linalg.norm(y_est, axis=-1) * np.linalg.norm(y_gt, axis=-1))
+    return np.where(sym, np.degrees(np.arccos(np.clip(cos_y, -1.0, 1.0))), full)
 
 
 def translation_error(t_est, t_gt) -> np.ndarray:
@@ -110,6 +127,17 @@ def adds_jnp(R_est, t_est, R_gt, t_gt, model_points):
         - 2.0 * jnp.einsum("bmi,bni->bmn", gt, est)
     )
     return jnp.sqrt(jnp.maximum(d2.min(axis=-1), 0.0) + 1e-12).mean(axis=-1)
+
+
+def rotation_error_deg_jnp(R_est, R_gt, symmetric=False):
+    """:func:`rotation_error_deg` with jax (jit-able, for training-time metrics): R (..., 3, 3),
+    ``symmetric`` bool or (...) bool -> (...) degrees. Not meant to be differentiated (arccos at
+    the clamped ends has no finite gradient)."""
+    tr = jnp.sum(R_est * R_gt, axis=(-2, -1))
+    full = jnp.degrees(jnp.arccos(jnp.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    y_est, y_gt = R_est[..., :, 1], R_gt[..., :, 1]
+    cos_y = jnp.sum(y_est * y_gt, -1) / (jnp.linalg.norm(y_est, axis=-1) * jnp.linalg.norm(y_gt, axis=-1))
+    return jnp.where(symmetric, jnp.degrees(jnp.arccos(jnp.clip(cos_y, -1.0, 1.0))), full)
 
 
 def add_or_adds_jnp(R_est, t_est, R_gt, t_gt, model_points, symmetric):

@@ -4,7 +4,6 @@ CategoryPoseNet (pose + size + NOCS) and the one-stage tracking config."""
 
 from ssconv_jax.models.backbones import BACKBONES, Backbone, BackboneSpec, backbone_spec
 from ssconv_jax.models.category import (
-    NOCS_CLASS_IDS,
     CategoryPoseConfig,
     CategoryPoseNet,
     TrackingPoseConfig,
@@ -17,5 +16,5 @@ from ssconv_jax.models.steering import FeatureSteering, steer
 
 __all__ = ["BACKBONES", "Backbone", "BackboneSpec", "CategoryPoseConfig", "CategoryPoseNet",
            "EquivariantPoseHead", "FeatureSteering", "HEADS", "InstancePoseConfig", "InstancePoseNet", "MLPPoseHead",
-           "NOCS_CLASS_IDS", "SSConvNet", "TrackingPoseConfig", "backbone_spec", "pose_from_votes",
+           "SSConvNet", "TrackingPoseConfig", "backbone_spec", "pose_from_votes",
            "steer", "tracking_config"]

@@ -30,15 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
+from ssconv_jax.data.readers.nocs import NOCS_CLASS_IDS
 from ssconv_jax.models.backbones import Backbone
 from ssconv_jax.models.heads import HEADS, pose_from_votes
 from ssconv_jax.models.instance import InstancePoseConfig, _centroid
 from ssconv_jax.models.steering import FeatureSteering
 
-__all__ = ["CategoryPoseConfig", "CategoryPoseNet", "NOCS_CLASS_IDS", "TrackingPoseConfig",
-           "tracking_config"]
-
-NOCS_CLASS_IDS = (1, 2, 3, 4, 5, 6)  # bottle, bowl, camera, can, laptop, mug
+__all__ = ["CategoryPoseConfig", "CategoryPoseNet", "TrackingPoseConfig", "tracking_config"]
 
 _N_SCALARS = 6  # per point: 3 log-size votes + 3 NOCS coordinates
 

@@ -3,40 +3,43 @@
 * :func:`load_category_samples` - every annotated instance of a NOCS subset as a
   :class:`CategorySample` (observed cloud, NOCS labels, pose with symmetric labels canonicalised),
 * :class:`CategoryBatches` - fixed-shape batches as a pure function of the step (resumable),
-* :func:`category_task` - the :class:`~ssconv_jax.training.trainer.TrainTask` (rotation + translation +
+* :func:`category_task` - the :class:`~ssconv_jax.training.state.TrainTask` (rotation + translation +
   size + NOCS of both stages, plus per-point votes),
 * :func:`make_category_predictor` / :func:`predict_frames` - jitted prediction and the per-image
-  result dicts that :func:`ssconv_jax.metrics.category.evaluate_nocs` scores.
+  result dicts that :func:`ssconv_jax.metrics.nocs_map.evaluate_nocs` scores.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from ssconv_jax.core.checks import CapacityOverflowError
-from ssconv_jax.core.rotations import geodesic_distance
-from ssconv_jax.data.batching import choose_indices, epoch_batch
-from ssconv_jax.data.readers.nocs import NOCS_MUG, NOCS_SYMMETRIC, NocsDataset, instance_points, read_gt_json
+from ssconv_jax.core.reductions import masked_mean
+from ssconv_jax.data.batching import choose_indices
+from ssconv_jax.data.readers.nocs import NocsDataset, instance_points, is_nocs_symmetric, read_gt_json
+from ssconv_jax.metrics.pose import rotation_error_deg_jnp
 from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet
-from ssconv_jax.pipelines.capacity import measure_capacities
-from ssconv_jax.pipelines.instance_task import augment, object_index
-from ssconv_jax.training.losses import masked_mean
-from ssconv_jax.training.trainer import TrainTask
+from ssconv_jax.pipelines.scaffold import (
+    StepBatches,
+    augment,
+    checked_predictor,
+    collate_examples,
+    eval_apply,
+)
+from ssconv_jax.training.state import TrainTask
 
-__all__ = ["CategoryBatches", "CategorySample", "canonical_symmetric_rotation", "category_task",
-           "decompose_srt", "is_symmetric", "load_category_samples", "make_category_predictor",
-           "predict_frames", "category_capacities", "class_mean_sizes", "compose_srt"]
+__all__ = ["MODEL_KEYS", "CategoryBatches", "CategorySample", "canonical_symmetric_rotation",
+           "category_task", "class_mean_sizes", "compose_srt", "decompose_srt",
+           "load_category_samples", "make_category_example", "make_category_predictor",
+           "predict_frames"]
 
-MODEL_KEYS = ("points", "rgb", "valid_points", "class_index")
+MODEL_KEYS = ("points", "rgb", "valid_points", "obj_index")
 
 
 @dataclass
@@ -45,14 +48,15 @@ class CategorySample:
 
     points (M, 3) camera-frame metres and colors (M, 3) in [0, 1] of its mask pixels with depth;
     nocs (M, 3) centred NOCS labels of those pixels (in the canonicalised frame); R (3, 3), t (3,)
-    metres: camera point = |size| R nocs + t; size (3,) metres (the box extents);
+    metres: camera point = |size| R nocs + t; size (3,) metres (the box extents); obj_id: the
+    NOCS class id (categories are the objects of this task);
     symmetric: the label was canonicalised about y (bottle, bowl, can; mug without handle).
     """
 
     points: np.ndarray
     colors: np.ndarray
     nocs: np.ndarray
-    class_id: int
+    obj_id: int
     R: np.ndarray
     t: np.ndarray
     size: np.ndarray
@@ -60,11 +64,6 @@ class CategorySample:
     handle_visible: bool
     prefix: str
     inst_id: int
-
-
-def is_symmetric(class_id: int, handle_visible: bool = True) -> bool:
-    """Bottle, bowl and can always; a mug when its handle is not visible."""
-    return int(class_id) in NOCS_SYMMETRIC or (int(class_id) == NOCS_MUG and not handle_visible)
 
 
 def decompose_srt(RT) -> tuple[np.ndarray, np.ndarray, float]:
@@ -134,7 +133,7 @@ def load_category_samples(root, subset: str, classes=None, max_points: int = 204
             R, t, s = decompose_srt(gt.RTs[k])
             nocs = obs["nocs"].astype(np.float64)
             hv = bool(gt.handle_visible[k])
-            sym = is_symmetric(cid, hv)
+            sym = is_nocs_symmetric(cid, hv)
             if sym:
                 Rc = canonical_symmetric_rotation(R, t)
                 nocs = nocs @ (R.T @ Rc)  # row form of R_y^T n, R_y = R^T Rc
@@ -149,41 +148,18 @@ def load_category_samples(root, subset: str, classes=None, max_points: int = 204
 def make_category_example(sample: CategorySample, rng, n_points: int) -> dict:
     idx, _ = choose_indices(len(sample.points), n_points, rng)
     return {"points": sample.points[idx], "rgb": sample.colors[idx], "nocs": sample.nocs[idx],
-            "class_id": np.int32(sample.class_id), "R": sample.R, "t": sample.t,
+            "obj_id": np.int32(sample.obj_id), "R": sample.R, "t": sample.t,
             "size": sample.size, "symmetric": np.bool_(sample.symmetric), "valid": np.bool_(True)}
 
 
-def _collate(examples, class_ids) -> dict:
-    b = {k: np.stack([e[k] for e in examples]) for k in examples[0]}
-    b["class_index"] = object_index(b["class_id"], class_ids)
-    b["valid_points"] = np.ones(b["points"].shape[:2], bool)
-    return b
+class CategoryBatches(StepBatches):
+    """:class:`~ssconv_jax.pipelines.scaffold.StepBatches` of :func:`make_category_example`.
+    Keys: points, rgb, nocs (B, N, 3), obj_id, obj_index, R, t, size, symmetric, valid,
+    valid_points."""
 
-
-class CategoryBatches:
-    """``batches(step) -> batch``: a pure function of the step (epoch-seeded shuffles), so a
-    resumed run sees the same data. Keys: points, rgb, nocs (B, N, 3), class_id, class_index,
-    R, t, size, symmetric, valid, valid_points."""
-
-    def __init__(self, samples, class_ids, batch_size: int, n_points: int, seed: int = 0):
-        if len(samples) < batch_size:
-            raise ValueError(f"batch_size: {batch_size} exceeds the {len(samples)} training samples")
-        self.samples, self.class_ids = samples, tuple(class_ids)
-        object_index([s.class_id for s in samples], self.class_ids)  # validates
-        self.batch_size, self.n_points, self.seed = batch_size, n_points, int(seed)
-        self.steps_per_epoch = len(samples) // batch_size
-
-    def __call__(self, step: int) -> dict:
-        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
-        return _collate([make_category_example(self.samples[int(i)], rng, self.n_points)
-                         for i in ids], self.class_ids)
-
-
-def _rotation_error_deg(R_pred, R_gt, symmetric):
-    """Geodesic angle, or for symmetric objects the angle between the y axes (degrees)."""
-    full = jnp.rad2deg(geodesic_distance(R_pred, R_gt))
-    cos_y = jnp.clip(jnp.sum(R_pred[..., :, 1] * R_gt[..., :, 1], -1), -1.0, 1.0)
-    return jnp.where(symmetric, jnp.rad2deg(jnp.arccos(cos_y)), full)
+    def __init__(self, samples, object_ids, batch_size: int, n_points: int, seed: int = 0):
+        super().__init__(samples, object_ids, batch_size,
+                         functools.partial(make_category_example, n_points=n_points), seed)
 
 
 def _pose_size_loss(R, t, s, b, unit: float):
@@ -255,7 +231,7 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
             lv = masked_mean(category_vote_loss(out["votes1"], b, cfg.scale), v)
             total, metrics["votes1"] = total + vote_weight * lv, lv
         diag = jnp.linalg.norm(b["size"], axis=-1)
-        metrics["rot_deg"] = masked_mean(_rotation_error_deg(out["R"], b["R"], b["symmetric"]), v)
+        metrics["rot_deg"] = masked_mean(rotation_error_deg_jnp(out["R"], b["R"], b["symmetric"]), v)
         unit, suffix = (1.0, "rel") if relative else (1000.0, "mm")
         metrics[f"trans_{suffix}"] = masked_mean(unit * jnp.linalg.norm(out["t"] - b["t"], axis=-1), v)
         metrics[f"size_{suffix}"] = masked_mean(unit * jnp.linalg.norm(out["s"] - b["size"], axis=-1), v)
@@ -268,31 +244,14 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
     return TrainTask(init=init, loss=loss, evaluate=evaluate, best_metric=best_metric)
 
 
-@functools.lru_cache(maxsize=32)
-def category_eval_apply(config: CategoryPoseConfig, n_iter: int | None = None):
-    """Jitted eval-mode apply of a config, cached per (config, n_iter) (one compile per shape)."""
-    net = CategoryPoseNet(config)
-    return jax.jit(lambda v, p, c, m, o: net.apply(v, p, c, m, o, train=False, n_iter=n_iter))
-
-
 def make_category_predictor(config: CategoryPoseConfig, variables, n_iter: int | None = None):
     """Jitted ``predict(batch) -> dict(R (B, 3, 3), t (B, 3), s (B, 3), R1, t1, s1)`` in eval
     mode; raises CapacityOverflowError when a valid cloud did not fit the capacities."""
-    run = category_eval_apply(config, n_iter)
-
-    def predict(batch):
-        out = run(variables, *[jnp.asarray(batch[k]) for k in MODEL_KEYS])
-        ovf = np.asarray(out["overflow"]) & np.asarray(batch.get("valid", True))
-        if ovf.any():
-            raise CapacityOverflowError(
-                f"{int(ovf.sum())} cloud(s) of this batch need more rows than the network's "
-                "capacities; retrain with larger capacities")
-        return {k: np.asarray(out[k]) for k in ("R", "t", "s", "R1", "t1", "s1")}
-
-    return predict
+    return checked_predictor(eval_apply(CategoryPoseNet, config, n_iter), variables, MODEL_KEYS,
+                             ("R", "t", "s", "R1", "t1", "s1"))
 
 
-def predict_frames(predict, samples, class_ids, n_points: int, batch_size: int = 16,
+def predict_frames(predict, samples, object_ids, n_points: int, batch_size: int = 16,
                    seed: int = 0, progress: bool = True):
     """Predict every sample (padding the last batch) and group them per image into the NOCS
     result dicts (gt_* from the labels, pred_* with score 1: the instances are the ground-truth
@@ -309,7 +268,7 @@ def predict_frames(predict, samples, class_ids, n_points: int, batch_size: int =
         pad = batch_size - len(ex)
         ex = ex + [dict(ex[0], valid=np.bool_(False)) for _ in range(pad)]
         t0 = time.perf_counter()
-        out = predict(_collate(ex, class_ids))
+        out = predict(collate_examples(ex, object_ids))
         seconds += time.perf_counter() - t0 if i else 0.0  # the first batch compiles
         preds += [{k: v[j] for k, v in out.items()} for j in range(len(chunk))]
     by_image: dict[str, list] = {}
@@ -326,7 +285,7 @@ def predict_frames(predict, samples, class_ids, n_points: int, batch_size: int =
             "image_path": prefix,
             "gt_class_ids": np.asarray(gt.class_ids, np.int64), "gt_RTs": np.asarray(gt.RTs),
             "gt_scales": np.asarray(gt.scales), "gt_handle_visibility": np.asarray(gt.handle_visible),
-            "pred_class_ids": np.asarray([s.class_id for s, _ in items], np.int64),
+            "pred_class_ids": np.asarray([s.obj_id for s, _ in items], np.int64),
             "pred_RTs": compose_srt(np.stack([p["R"] for p in pr]), np.stack([p["t"] for p in pr]), diag),
             "pred_scales": sizes / diag[:, None],
             "pred_scores": np.ones(len(items)),
@@ -335,40 +294,11 @@ def predict_frames(predict, samples, class_ids, n_points: int, batch_size: int =
     return results, seconds
 
 
-def category_capacities(config: CategoryPoseConfig, samples, margin: float = 1.25) -> CategoryPoseConfig:
-    """``config`` with capacities measured on ``samples`` where it leaves them None.
-
-    The backbone levels are measured on the metric clouds. Feature-Steering re-voxelises the
-    cloud divided by the predicted diagonal, clipped below at ``sigma_clip[0] * |size_ref|``
-    (in the synthetic data the true diagonals lie within 0.70-1.25 x the class means): its levels
-    and dilating convs are measured on clouds divided by that lower bound, the largest they can
-    become.
-    """
-
-
-    strides = config.spec.level_strides()
-    cap = measure_capacities(samples, config.n_points, config.voxel_size, config.grid, strides,
-                             margin=margin)
-    refs = np.linalg.norm(config.size_refs, axis=-1)
-    index = {c: i for i, c in enumerate(config.object_ids)}
-    normed = [SimpleNamespace(points=s.points / (config.sigma_clip[0] * refs[index[s.class_id]]))
-              for s in samples]
-    v0 = config.steer_voxel_sizes[0] / strides[0]  # measure_capacities applies the strides
-    st = measure_capacities(normed, config.n_points, v0, config.grid, strides, margin=margin)
-    return dataclasses.replace(
-        config,
-        input_capacity=config.input_capacity or cap["input"],
-        level_capacities=config.level_capacities or cap["levels"],
-        steer_capacities=config.steer_capacities or st["steer"],
-        dilate_capacities=config.dilate_capacities or st["dilate"],
-    )
-
-
-def class_mean_sizes(samples, class_ids) -> tuple:
-    """Mean box size (x, y, z) in metres of each class of ``class_ids`` over ``samples``."""
+def class_mean_sizes(samples, object_ids) -> tuple:
+    """Mean box size (x, y, z) in metres of each class of ``object_ids`` over ``samples``."""
     out = []
-    for c in class_ids:
-        sizes = [s.size for s in samples if s.class_id == c]
+    for c in object_ids:
+        sizes = [s.size for s in samples if s.obj_id == c]
         if not sizes:
             raise ValueError(f"samples: no training instance of class {c}")
         out.append(tuple(float(x) for x in np.mean(sizes, axis=0)))

@@ -1,93 +1,51 @@
-"""Instance-level pose: batches, augmentation, the training task, prediction and evaluation.
-
-Everything the ``ssconv-jax train / evaluate / predict / demo`` commands do is a function here:
+"""Instance-level pose: batches, the training task, prediction and the object names of a dataset.
 
 * :class:`InstanceBatches` - fixed-shape batches as a pure function of the step (resumable),
-* :func:`augment` - rotation / translation jitter of the observed cloud (labels follow),
-* :func:`instance_task` - the :class:`~ssconv_jax.training.trainer.TrainTask` (ADD(-S) of both stages),
-* :func:`make_predictor` - a jitted ``batch -> (R, t)`` for :func:`~ssconv_jax.metrics.instance_eval.evaluate_predictor`.
+* :func:`instance_task` - the :class:`~ssconv_jax.training.state.TrainTask` (ADD(-S) of both stages),
+* :func:`make_predictor` - a jitted ``batch -> (R, t)`` for
+  :func:`~ssconv_jax.metrics.instance_eval.evaluate_predictor`,
+* :func:`dataset_object_names` - object names of a BOP dataset (synthetic, LineMOD or ids).
+
+The shared pieces (augmentation, split, object index, capacities) are in
+:mod:`ssconv_jax.pipelines.scaffold`.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
+import os
 
-import e3nn_jax as e3nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax.core.checks import CapacityOverflowError
 from ssconv_jax.core.equivariance import grid_rotations
-from ssconv_jax.core.rotations import geodesic_distance, random_jitter_rotation
-from ssconv_jax.data.batching import collate, epoch_batch, make_example
+from ssconv_jax.core.reductions import masked_mean
+from ssconv_jax.core.rotations import geodesic_distance
+from ssconv_jax.data.batching import make_example
+from ssconv_jax.data.readers.bop import read_models_info
+from ssconv_jax.data.readers.linemod_meta import LINEMOD_DIAMETERS_MM, LINEMOD_NAMES
+from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object
 from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
-from ssconv_jax.pipelines.capacity import measure_capacities
-from ssconv_jax.training.losses import masked_mean, point_matching_loss
-from ssconv_jax.training.trainer import TrainTask
+from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
+from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
+from ssconv_jax.training.losses import point_matching_loss
+from ssconv_jax.training.state import TrainTask
 
-__all__ = ["InstanceBatches", "augment", "check_overflow", "default_capacities", "eval_apply",
-           "instance_task",
-           "make_predictor", "object_index", "pose_equivariance_error", "vote_loss"]
+__all__ = ["MODEL_KEYS", "InstanceBatches", "dataset_object_names", "eval_apply", "instance_task",
+           "make_predictor", "pose_equivariance_error", "vote_loss"]
 
 MODEL_KEYS = ("points", "rgb", "valid_points", "obj_index")
 
 
-def object_index(obj_ids, object_ids) -> np.ndarray:
-    """Positions of ``obj_ids`` in the network's ``object_ids`` (clear error for unknown ones)."""
-    table = {int(o): i for i, o in enumerate(object_ids)}
-    unknown = sorted({int(o) for o in np.ravel(obj_ids)} - set(table))
-    if unknown:
-        raise ValueError(f"obj_id: objects {unknown} are not among the network's object_ids "
-                         f"{tuple(object_ids)}")
-    return np.asarray([table[int(o)] for o in np.ravel(obj_ids)], np.int32).reshape(np.shape(obj_ids))
-
-
-def add_model_inputs(batch: dict, object_ids) -> dict:
-    """Add ``obj_index`` and ``valid_points`` (B, N) (all rows of a fixed-size cloud are real
-    points: resampled duplicates are averaged into their voxel like any other point)."""
-    b = dict(batch)
-    b["obj_index"] = object_index(b["obj_id"], object_ids)
-    b["valid_points"] = np.ones(b["points"].shape[:2], bool)
-    return b
-
-
-class InstanceBatches:
-    """``batches(step) -> batch``: a pure function of the step, so a resumed run sees the same data.
-
-    Epoch e = step // steps_per_epoch shuffles the samples with SeedSequence([seed, e]); batch
-    b of it draws its points with SeedSequence([seed, e, b]).
-    """
+class InstanceBatches(StepBatches):
+    """:class:`~ssconv_jax.pipelines.scaffold.StepBatches` of
+    :func:`ssconv_jax.data.batching.make_example` (N points, M model points per sample)."""
 
     def __init__(self, samples, object_ids, batch_size: int, n_points: int, n_model_points: int,
                  seed: int = 0):
-        if len(samples) < batch_size:
-            raise ValueError(f"batch_size: {batch_size} exceeds the {len(samples)} training samples")
-        self.samples, self.object_ids = samples, tuple(object_ids)
-        object_index([s.obj_id for s in samples], self.object_ids)  # validates
-        self.batch_size, self.n_points, self.n_model_points = batch_size, n_points, n_model_points
-        self.seed = int(seed)
-        self.steps_per_epoch = len(samples) // batch_size
-
-    def __call__(self, step: int) -> dict:
-        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
-        ex = [make_example(self.samples[int(i)], rng, self.n_points, self.n_model_points) for i in ids]
-        return add_model_inputs(collate(ex), self.object_ids)
-
-
-def augment(batch: dict, key, rot_deg: float = 5.0, trans_m: float = 0.02, so3: bool = False):
-    """Rigidly move each observed cloud about its centroid c: p' = Q (p - c) + c + d, with Q
-    Euler jitter of +-rot_deg per angle (or uniform on SO(3) with ``so3``) and d uniform in
-    +-trans_m per axis; the labels follow: R' = Q R, t' = Q (t - c) + c + d."""
-    kq, kd = jax.random.split(key)
-    n = batch["points"].shape[0]
-    Q = e3nn.rand_matrix(kq, (n,)) if so3 else random_jitter_rotation(kq, (n,), rot_deg)
-    d = jax.random.uniform(kd, (n, 3), minval=-trans_m, maxval=trans_m)
-    c = jnp.mean(batch["points"], axis=1)
-    pts = jnp.einsum("bij,bnj->bni", Q, batch["points"] - c[:, None]) + (c + d)[:, None]
-    t = jnp.einsum("bij,bj->bi", Q, batch["t"] - c) + c + d
-    return dict(batch, points=pts, R=Q @ batch["R"], t=t)
+        super().__init__(samples, object_ids, batch_size, functools.partial(
+            make_example, n_points=n_points, n_model_points=n_model_points), seed)
 
 
 def vote_loss(votes, rel, batch, scale: float):
@@ -145,56 +103,51 @@ def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0
     return TrainTask(init=init, loss=loss, evaluate=evaluate, best_metric=best_metric)
 
 
-def check_overflow(step: int, metrics) -> None:
-    """Training callback: stop with a clear error when a capacity overflowed."""
-    if float(metrics.get("overflow", 0.0)) > 0:
-        raise CapacityOverflowError(
-            f"step {step}: a cloud needed more rows than a level capacity of the network; "
-            "rerun with larger capacities (model.level_capacities / steer_capacities / "
-            "dilate_capacities) or a larger capacity margin")
-
-
-@functools.lru_cache(maxsize=32)
 def eval_apply(config: InstancePoseConfig, n_iter: int | None = None):
     """The jitted eval-mode ``apply(variables, points, rgb, valid, obj_index)`` of a network
-    config, cached per (config, n_iter) so that periodic validation, the final evaluation,
-    equivariance checks and predictions in one process compile it once per batch shape."""
-    net = InstancePoseNet(config)
-    return jax.jit(lambda v, p, c, m, o: net.apply(v, p, c, m, o, train=False, n_iter=n_iter))
+    config (cached: :func:`ssconv_jax.pipelines.scaffold.eval_apply`)."""
+    return cached_eval_apply(InstancePoseNet, config, n_iter)
 
 
 def make_predictor(net: InstancePoseNet, variables, n_iter: int | None = None):
-    """Jitted ``predict(batch) -> (R (B, 3, 3), t (B, 3))`` in eval mode; raises
-    CapacityOverflowError when a cloud did not fit the network's capacities."""
+    """Jitted ``predict(batch) -> (R (B, 3, 3), t (B, 3))`` in eval mode (``batch`` of
+    :func:`ssconv_jax.data.batching.collate`); raises CapacityOverflowError when a cloud did not
+    fit the network's capacities."""
     object_ids = net.config.object_ids
-    run = eval_apply(net.config, n_iter)
+    run = checked_predictor(eval_apply(net.config, n_iter), variables, MODEL_KEYS, ("R", "t"))
 
     def predict(batch):
-        b = add_model_inputs(batch, object_ids) if "obj_index" not in batch else batch
-        out = run(variables, *[jnp.asarray(b[k]) for k in MODEL_KEYS])
-        ovf = np.asarray(out["overflow"]) & np.asarray(b.get("valid", True))
-        if ovf.any():
-            raise CapacityOverflowError(
-                f"{int(ovf.sum())} cloud(s) of this batch need more rows than the network's "
-                "capacities; retrain (or re-export) with larger capacities")
-        return np.asarray(out["R"]), np.asarray(out["t"])
+        out = run(add_model_inputs(batch, object_ids) if "obj_index" not in batch else batch)
+        return out["R"], out["t"]
 
     return predict
 
 
-def default_capacities(config: InstancePoseConfig, samples, margin: float = 1.25) -> InstancePoseConfig:
-    """``config`` with capacities measured on ``samples`` where it leaves them None."""
+def _is_synthetic(info: dict) -> bool:
+    """Whether models_info entries are those of :mod:`ssconv_jax.data.synth.meshes` (the
+    generator writes its library's diameters; a real dataset matching all of them is unlikely)."""
+    return all(o in SYNTH_OBJECT_IDS and abs(info[o]["diameter"] - 1000 * get_object(o).diameter) < 1e-3
+               for o in info)
 
 
-    cap = measure_capacities(samples, config.n_points, config.voxel_size, config.grid,
-                             config.spec.level_strides(), margin=margin)
-    return replace(
-        config,
-        input_capacity=config.input_capacity or cap["input"],
-        level_capacities=config.level_capacities or cap["levels"],
-        steer_capacities=config.steer_capacities or cap["steer"],
-        dilate_capacities=config.dilate_capacities or cap["dilate"],
-    )
+def _is_linemod(info: dict) -> bool:
+    known = [o for o in info if o in LINEMOD_DIAMETERS_MM]
+    return (bool(known) and all(o in LINEMOD_NAMES for o in info)
+            and all(abs(info[o]["diameter"] - LINEMOD_DIAMETERS_MM[o]) <= 0.01 * LINEMOD_DIAMETERS_MM[o]
+                    for o in known))
+
+
+def dataset_object_names(root) -> dict[int, str]:
+    """Object names of a BOP dataset, from its ``models/models_info.json``: the synthetic
+    library's names for a dataset written by :func:`ssconv_jax.data.synth.bop_scenes.generate_bop_dataset`
+    (recognised by its model diameters), LineMOD names for LineMOD (diameters within 1 %),
+    otherwise a ``name`` key of the entries or ``obj_<id>``."""
+    info = read_models_info(os.path.join(os.fspath(root), "models", "models_info.json"))
+    if _is_synthetic(info):
+        return {o: get_object(o).name for o in info}
+    if _is_linemod(info):
+        return {o: LINEMOD_NAMES[o] for o in info}
+    return {o: str(e.get("name", f"obj_{o:06d}")) for o, e in info.items()}
 
 
 def pose_equivariance_error(net: InstancePoseNet, variables, batch: dict, rotations=None,

@@ -1,101 +1,141 @@
-"""Shared plumbing of the run configs (instance, category, tracking): dict / YAML / JSON round
-trips with nested ``model`` and ``train`` sections, and ``--set section.key=value`` overrides."""
+"""Shared plumbing of the run configs (instance, category, tracking).
+
+* :func:`check_run_fields` - the range checks of the run-level fields every task shares (each
+  run config's ``__post_init__`` calls it; messages name the field);
+* :func:`apply_overrides` - ``--set section.key=value`` overrides;
+* :func:`config_differences` - what a resumed run's given config changes against the saved one;
+* :func:`restore_run` - (meta, variables) of a run folder of a task.
+
+The run configs themselves are dataclasses with :class:`~ssconv_jax.common.config.ConfigMixin`
+(one generic, typed and validated ``from_dict`` / ``to_dict`` / ``load``).
+"""
 
 from __future__ import annotations
 
-import dataclasses
+import math
 from pathlib import Path
-from typing import ClassVar
 
 import yaml
 
-from ssconv_jax.training.trainer import (
-    BEST_DIR,
-    CHECKPOINT_DIR,
-    TrainConfig,
-    latest_step,
-    load_run_config,
-    restore_checkpoint,
-)
+from ssconv_jax.common.config import ConfigError
+from ssconv_jax.training.checkpoints import BEST_DIR, CHECKPOINT_DIR, latest_step, restore_checkpoint
+from ssconv_jax.training.run_files import CONFIG_FILE, load_run_config
 
-__all__ = ["RunConfigMixin", "apply_overrides"]
+__all__ = ["RUN_LOCAL_KEYS", "apply_overrides", "check_run_fields", "config_differences",
+           "restore_run"]
+
+#: keys of a run config's dict that describe where and how a call runs, not what it trains:
+#: they never make a resumed run "different"
+RUN_LOCAL_KEYS = ("train.out_dir", "train.progress")
+
+# field -> (lower bound, inclusive, upper bound or None (exclusive)); fields a config lacks are skipped
+_RANGES = {
+    "augment_rot_deg": (0.0, True, None),
+    "augment_trans_m": (0.0, True, None),
+    "perturb_rot_deg": (0.0, True, None),
+    "perturb_trans_m": (0.0, True, None),
+    "perturb_size_log": (0.0, True, None),
+    "init_noise_m": (0.0, True, None),
+    "vote_weight": (0.0, True, None),
+    "nocs_weight": (0.0, True, None),
+    "capacity_margin": (1.0, True, None),
+    "val_fraction": (0.0, True, 1.0),
+    "enlarge": (1.0, True, None),
+}
+_AT_LEAST_ONE = ("eval_samples", "n_model_points", "max_points", "track_batch")
 
 
-class RunConfigMixin:
-    """For a dataclass with a ``model`` field (of ``model_class``) and a ``train`` field
-    (:class:`~ssconv_jax.training.trainer.TrainConfig`); ``int_tuple_fields`` hold tuples of ints or None."""
-
-    model_class: ClassVar[type]
-    int_tuple_fields: ClassVar[tuple[str, ...]] = ()
-
-    def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["model"] = self.model.to_dict()
-        d["train"] = self.train.to_dict()
-        for name in self.int_tuple_fields:
-            d[name] = None if d[name] is None else list(d[name])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict):
-
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(names)}")
-        d = dict(d)
-        if isinstance(d.get("model"), dict):
-            d["model"] = cls.model_class.from_dict(d["model"])
-        if isinstance(d.get("train"), dict):
-            d["train"] = TrainConfig.from_dict(d["train"])
-        for name in cls.int_tuple_fields:
-            if d.get(name) is not None:
-                d[name] = tuple(int(o) for o in d[name])
-        return cls(**d)
-
-    @classmethod
-    def load(cls, path):
-        """From a YAML or JSON file."""
-
-        with open(path) as f:
-            data = yaml.safe_load(f) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of config keys")
-        return cls.from_dict(data)
+def check_run_fields(config) -> None:
+    """Range checks of the run-level fields of ``config`` (those it has; see ``_RANGES``):
+    finite numbers within their ranges, counts >= 1, ``objects`` a non-empty tuple or None.
+    Raises ConfigError ``Cls.field: ...``."""
+    cls = type(config).__name__
+    for name, (lo, _, hi) in _RANGES.items():
+        if not hasattr(config, name):
+            continue
+        v = getattr(config, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{cls}.{name}: must be a finite number, got {v!r}")
+        if v < lo or (hi is not None and v >= hi):
+            rng = f">= {lo:g}" if hi is None else f"in [{lo:g}, {hi:g})"
+            raise ConfigError(f"{cls}.{name}: must be {rng}, got {v!r}")
+    for name in _AT_LEAST_ONE:
+        if hasattr(config, name):
+            v = getattr(config, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{cls}.{name}: must be an int >= 1, got {v!r}")
+    objects = getattr(config, "objects", None)
+    if objects is not None:
+        if len(objects) == 0:
+            raise ConfigError(f"{cls}.objects: give at least one object id, or null for all")
+        if len(set(objects)) != len(objects):
+            raise ConfigError(f"{cls}.objects: repeated ids in {tuple(objects)}")
 
 
 def apply_overrides(config, overrides):
     """``["train.steps=100", "model.head=mlp", ...]`` applied to a run config (values parsed as
-    YAML); returns a new config of the same type."""
-
+    YAML); returns a new config of the same type. Errors name the key."""
     d = config.to_dict()
     for item in overrides or ():
         if "=" not in item:
-            raise ValueError(f"--set: expected key=value, got {item!r}")
+            raise ConfigError(f"--set: expected key=value, got {item!r}")
         key, value = item.split("=", 1)
-        node, parts = d, key.split(".")
-        for p in parts[:-1]:
+        node, parts = d, key.strip().split(".")
+        for i, p in enumerate(parts[:-1]):
             if not isinstance(node.get(p), dict):
-                raise ValueError(f"--set: unknown section {p!r} in {key!r}")
+                where = ".".join(parts[:i + 1])
+                raise ConfigError(f"--set {key}: unknown section {where!r}")
             node = node[p]
         if parts[-1] not in node:
-            raise ValueError(f"--set: unknown key {key!r}")
-        node[parts[-1]] = yaml.safe_load(value)
+            raise ConfigError(f"--set {key}: unknown key; known here: {', '.join(sorted(node))}")
+        try:
+            node[parts[-1]] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {key}: value {value!r} is not valid YAML") from None
     return type(config).from_dict(d)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(saved: dict, given: dict, allow_more_steps: bool = True) -> list[str]:
+    """``["train.lr: saved 0.01, given 0.001", ...]``: the keys where two run-config dicts
+    differ (``RUN_LOCAL_KEYS`` ignored). With ``allow_more_steps`` a larger ``train.steps`` is
+    not a difference (it extends the run)."""
+    a, b = _flat(saved), _flat(given)
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key in RUN_LOCAL_KEYS:
+            continue
+        x, y = a.get(key), b.get(key)
+        if x == y:
+            continue
+        if (allow_more_steps and key == "train.steps" and isinstance(x, int) and isinstance(y, int)
+                and y > x):
+            continue
+        out.append(f"{key}: saved {x!r}, given {y!r}")
+    return out
 
 
 def restore_run(run_dir, task: str, which: str = "best"):
     """(meta of config.json, variables {"params", "batch_stats"}) of a run folder of ``task``;
     ``which`` = "best" (falls back to the latest checkpoint when the run has no best/) or
     "latest". Clear errors for a missing folder, another task's run or no checkpoint."""
-
-
     run_dir = Path(run_dir)
-    if not (run_dir / "config.json").exists():
-        raise FileNotFoundError(f"checkpoint: {run_dir} is not a run folder (no config.json)")
+    if not (run_dir / CONFIG_FILE).exists():
+        raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
     _, meta = load_run_config(run_dir)
     if meta.get("task") != task:
         raise ValueError(f"checkpoint: {run_dir} holds a {meta.get('task')!r} run, not {task!r}")
+    if which not in ("best", "latest"):
+        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
     where = run_dir / BEST_DIR
     if which == "latest" or not where.exists() or latest_step(where) is None:
         where = run_dir / CHECKPOINT_DIR

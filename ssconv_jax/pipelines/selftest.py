@@ -1,4 +1,5 @@
-"""``ssconv-jax selftest``: check equivariance and correctness on this machine, and time it.
+"""Check equivariance and correctness on this machine, and time it (``ssconv-jax selftest``,
+whose argparse part is :mod:`ssconv_jax.cli.selftest`).
 
 1. Steerable basis under random continuous rotations (all l_in, l_out <= 3).
 2. A 5-block SS-Conv network with pooling (l <= 3) under all 24 grid rotations, eval and train.
@@ -8,8 +9,6 @@
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 
 import jax
@@ -105,25 +104,3 @@ def run_selftest(grid: int = 32, channels_mul: int = 4, repeats: int = 5, seed: 
     assert err_dense < 1e-4, "sparse convolution differs from the dense convolution"
     say("selftest passed")
     return results
-
-
-def add_selftest_parser(subparsers) -> None:
-    p = subparsers.add_parser("selftest", help="check equivariance and correctness, and time a layer")
-    p.add_argument("--grid", type=int, default=32, help="grid size of the timing test (default 32)")
-    p.add_argument("--mul", type=int, default=4, help="multiplicity per l of the timed layer")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
-    p.set_defaults(func=_main)
-
-
-def _main(args: argparse.Namespace) -> int:
-    try:
-        res = run_selftest(args.grid, args.mul, args.repeats, args.seed)
-    except AssertionError as err:
-        print(f"selftest FAILED: {err}")
-        return 1
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0

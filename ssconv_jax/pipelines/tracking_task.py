@@ -16,19 +16,21 @@ estimate (:func:`closest_symmetric_rotation`), the label that keeps a track cont
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
-from ssconv_jax.data.batching import choose_indices, epoch_batch
-from ssconv_jax.data.readers.nocs import NocsDataset
-from ssconv_jax.pipelines.category_task import _collate, compose_srt, decompose_srt, is_symmetric
-from ssconv_jax.pipelines.instance_task import object_index
+from ssconv_jax.data.batching import choose_indices
+from ssconv_jax.data.readers.nocs import NocsDataset, is_nocs_symmetric
+from ssconv_jax.pipelines.category_task import compose_srt, decompose_srt
+from ssconv_jax.pipelines.scaffold import StepBatches, collate_examples
 
 __all__ = ["TrackingBatches", "TrackingSample", "box_crop", "closest_symmetric_rotation",
-           "crop_region_points", "load_tracking_samples", "track_sequence", "track_dataset"]
+           "crop_region_points", "load_tracking_samples", "normalise", "track_dataset", "track_sequence",
+           "tracking_example"]
 
 
 def closest_symmetric_rotation(R_ref, R) -> np.ndarray:
@@ -84,11 +86,11 @@ def normalise(points, R, t, sigma):
 class TrackingSample:
     """An annotated instance with the depth around it (no mask): points (M, 3), colors (M, 3)
     of every pixel in the region of its box enlarged by ``margin``; R, t, size (metres) the
-    ground truth (R not canonicalised); class_id; symmetric."""
+    ground truth (R not canonicalised); obj_id: the NOCS class id; symmetric."""
 
     points: np.ndarray
     colors: np.ndarray
-    class_id: int
+    obj_id: int
     R: np.ndarray
     t: np.ndarray
     size: np.ndarray
@@ -123,7 +125,7 @@ def load_tracking_samples(root, subset: str, margin: float = 2.2, max_points: in
                 pts, cols = pts[idx], cols[idx]
             cid = int(gt.class_ids[k])
             out.append(TrackingSample(pts, cols, cid, R, t, size,
-                                      is_symmetric(cid, bool(gt.handle_visible[k]))))
+                                      is_nocs_symmetric(cid, bool(gt.handle_visible[k]))))
     return out
 
 
@@ -150,40 +152,30 @@ def tracking_example(sample: TrackingSample, rng, n_points: int, rot_deg: float,
     idx, _ = choose_indices(len(pts), n_points, rng)
     R_gt = closest_symmetric_rotation(R_prev, sample.R) if sample.symmetric else sample.R
     return {"points": normalise(pts[idx], R_prev, t_prev, sigma), "rgb": cols[idx],
-            "nocs": np.zeros((n_points, 3), np.float32), "class_id": np.int32(sample.class_id),
+            "nocs": np.zeros((n_points, 3), np.float32), "obj_id": np.int32(sample.obj_id),
             "R": (R_prev.T @ R_gt).astype(np.float32),
             "t": (R_prev.T @ (sample.t - t_prev) / sigma).astype(np.float32),
             "size": (sample.size / sigma).astype(np.float32),
             "symmetric": np.bool_(sample.symmetric), "valid": np.bool_(True)}
 
 
-class TrackingBatches:
-    """``batches(step) -> batch`` of :func:`tracking_example` (pure function of the step).
+class TrackingBatches(StepBatches):
+    """:class:`~ssconv_jax.pipelines.scaffold.StepBatches` of :func:`tracking_example`.
 
     rot_deg / trans_m / size_log: the perturbation of the previous estimate (uniform angle about
-    a random axis up to rot_deg, +-trans_m per axis, per-axis size factor exp(+-size_log)).
+    a random axis up to rot_deg, +-trans_m per axis, per-axis size factor exp(+-size_log));
+    enlarge: the crop cube's side / the longest box side.
     """
 
-    def __init__(self, samples, class_ids, batch_size: int, n_points: int, seed: int = 0,
-                 rot_deg: float = 15.0, trans_m: float = 0.03, size_log: float = 0.15):
-
-        if len(samples) < batch_size:
-            raise ValueError(f"batch_size: {batch_size} exceeds the {len(samples)} training samples")
-        object_index([s.class_id for s in samples], class_ids)
-        self.samples, self.class_ids = samples, tuple(class_ids)
-        self.batch_size, self.n_points, self.seed = batch_size, n_points, int(seed)
-        self.rot_deg, self.trans_m, self.size_log = rot_deg, trans_m, size_log
-        self.steps_per_epoch = len(samples) // batch_size
-
-    def __call__(self, step: int) -> dict:
-
-        ids, rng = epoch_batch(self.seed, step, len(self.samples), self.batch_size)
-        ex = [tracking_example(self.samples[int(i)], rng, self.n_points, self.rot_deg,
-                               self.trans_m, self.size_log) for i in ids]
-        return _collate(ex, self.class_ids)
+    def __init__(self, samples, object_ids, batch_size: int, n_points: int, seed: int = 0,
+                 rot_deg: float = 15.0, trans_m: float = 0.03, size_log: float = 0.15,
+                 enlarge: float = 1.3):
+        super().__init__(samples, object_ids, batch_size, functools.partial(
+            tracking_example, n_points=n_points, rot_deg=rot_deg, trans_m=trans_m,
+            size_log=size_log, enlarge=enlarge), seed)
 
 
-def track_sequence(predict, frames, class_ids, n_points: int, batch_size: int,
+def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
                    init_noise_m: float = 0.02, enlarge: float = 1.3, seed: int = 0,
                    min_points: int = 8) -> dict:
     """Track every instance annotated in the first frame of ``frames`` (a FrameSequence).
@@ -226,12 +218,12 @@ def track_sequence(predict, frames, class_ids, n_points: int, batch_size: int,
             idx, _ = choose_indices(len(pts), n_points, rng)
             sigma = float(np.linalg.norm(st["size"]))
             ex.append({"points": normalise(pts[idx], st["R"], st["t"], sigma), "rgb": cols[idx],
-                       "class_id": np.int32(st["class_id"]), "valid": np.bool_(True)})
+                       "obj_id": np.int32(st["class_id"]), "valid": np.bool_(True)})
             which.append(j)
         if ex:
             pad = batch_size - len(ex)
             ex += [dict(ex[0], valid=np.bool_(False)) for _ in range(pad)]
-            out = predict(_collate(ex, class_ids))
+            out = predict(collate_examples(ex, object_ids))
             for row, j in enumerate(which):
                 st = state[j]
                 sigma = float(np.linalg.norm(st["size"]))
@@ -267,7 +259,7 @@ def track_sequence(predict, frames, class_ids, n_points: int, batch_size: int,
     return {"tracks": tracks, "seconds": seconds, "frames": len(frames) - 1 - (1 if n_calls else 0)}
 
 
-def track_dataset(predict, dataset, class_ids, n_points: int, batch_size: int, seed: int = 0,
+def track_dataset(predict, dataset, object_ids, n_points: int, batch_size: int, seed: int = 0,
                   progress: bool = True, **kw) -> dict:
     """:func:`track_sequence` over every scene of a NocsDataset. Returns {"tracks": [...],
     "fps": timed frames per second (all objects of a frame together), "objects_per_second",
@@ -276,7 +268,7 @@ def track_dataset(predict, dataset, class_ids, n_points: int, batch_size: int, s
     tracks, seconds, frames, objects = [], 0.0, 0, 0
     for i, scene in enumerate(tqdm(dataset.scenes(), desc="tracking", disable=not progress,
                                    leave=False)):
-        res = track_sequence(predict, dataset.sequence(scene), class_ids, n_points, batch_size,
+        res = track_sequence(predict, dataset.sequence(scene), object_ids, n_points, batch_size,
                              seed=seed + i, **kw)
         tracks += res["tracks"]
         seconds += res["seconds"]

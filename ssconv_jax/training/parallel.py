@@ -1,6 +1,6 @@
 """Data parallelism over devices with ``jax.sharding``: a 1-D mesh, sharded batches, replicated state.
 
-The training loop (:class:`ssconv_jax.training.trainer.Trainer`) uses these helpers for any device count:
+The training loop (:class:`ssconv_jax.training.loop.Trainer`) uses these helpers for any device count:
 parameters, batch statistics and optimiser state are replicated on every device of a 1-D mesh
 whose only axis is ``"data"``; each batch is split along its leading (sample) axis. Under ``jit``
 XLA partitions the step over the mesh (GSPMD), so means over the batch - the loss and the
@@ -169,7 +169,7 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
     every process can reach), ``num_processes`` and this process's ``process_id`` (0-based).
     ``kwargs`` go to ``jax.distributed.initialize`` (e.g. ``local_device_ids``). Afterwards
     ``jax.devices()`` lists every process's devices, ``make_mesh()`` spans all of them and the
-    :class:`~ssconv_jax.training.trainer.Trainer` shards each global batch over them.
+    :class:`~ssconv_jax.training.loop.Trainer` shards each global batch over them.
     """
     jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
                                process_id=process_id, **kwargs)

@@ -1,5 +1,6 @@
 """Pose metrics on hand-computed cases."""
 
+import jax
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -63,6 +64,39 @@ def test_rotation_error_known_angles():
     assert M.rotation_error_deg(np.eye(3) * (1 + 1e-9), np.eye(3)) == 0.0
     assert M.rotation_error_deg(np.diag([-1.0, -1.0, 1.0]) * (1 + 1e-9),
                                 np.eye(3)) == pytest.approx(180.0)
+
+
+def _rot(axis, deg):
+    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+
+
+def test_rotation_error_symmetric_about_y():
+    R_gt = _rot("x", 20.0) @ _rot("z", -15.0)
+    about_y = R_gt @ _rot("y", 70.0)  # a turn about the model y axis
+    about_x = R_gt @ _rot("x", 30.0)  # tilts the y axis by 30 degrees
+    assert M.rotation_error_deg(about_y, R_gt) == pytest.approx(70.0, abs=1e-9)
+    assert M.rotation_error_deg(about_y, R_gt, symmetric=True) == pytest.approx(0.0, abs=1e-5)
+    assert M.rotation_error_deg(about_x, R_gt, symmetric=True) == pytest.approx(30.0, abs=1e-9)
+    # y turned upside down: 180 degrees either way
+    flip = R_gt @ _rot("x", 180.0)
+    assert M.rotation_error_deg(flip, R_gt, symmetric=True) == pytest.approx(180.0, abs=1e-5)
+    # batched, with a per-sample flag
+    R_est = np.stack([about_y, about_y, about_x])
+    err = M.rotation_error_deg(R_est, R_gt, symmetric=np.array([False, True, True]))
+    assert err.shape == (3,)
+    np.testing.assert_allclose(err, [70.0, 0.0, 30.0], atol=1e-5)
+    np.testing.assert_allclose(M.rotation_error_deg(R_est, R_gt), [70.0, 70.0, 30.0], atol=1e-9)
+
+
+def test_rotation_error_jax_matches_numpy():
+    R_gt = Rotation.random(5, random_state=6).as_matrix()
+    R_est = Rotation.random(5, random_state=7).as_matrix()
+    R_est[1] = R_gt[1] @ _rot("y", 40.0)
+    sym = np.array([True, True, False, True, False])
+    want = M.rotation_error_deg(R_est, R_gt, symmetric=sym)
+    got = jax.jit(M.rotation_error_deg_jnp)(R_est.astype(np.float32), R_gt.astype(np.float32), sym)
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-2)
+    assert float(got[1]) < 0.1  # about y: no error for a symmetric object
 
 
 def test_strict_threshold():

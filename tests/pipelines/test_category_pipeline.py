@@ -1,5 +1,6 @@
-"""Category-level pose + size and tracking pipelines: labels, crops, and the CLI end to end on a
-small synthetic NOCS dataset (tiny backbone, a few steps: this checks plumbing, not accuracy)."""
+"""Category-level pose + size and tracking pipelines: labels, crops, and train -> evaluate end to
+end (through the task registry) on a small synthetic NOCS dataset (tiny backbone, a few steps:
+this checks plumbing, not accuracy)."""
 
 from __future__ import annotations
 
@@ -9,13 +10,17 @@ import numpy as np
 import pytest
 
 from ssconv_jax.core.rotations import euler_rotation
+from ssconv_jax.data.readers.nocs import is_nocs_symmetric
+from ssconv_jax.pipelines.category_run import CategoryRunConfig
 from ssconv_jax.pipelines.category_task import (
     canonical_symmetric_rotation,
     compose_srt,
     decompose_srt,
-    is_symmetric,
     load_category_samples,
 )
+from ssconv_jax.pipelines.registry import get_task
+from ssconv_jax.pipelines.run_config import apply_overrides
+from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 from ssconv_jax.pipelines.tracking_task import (
     TrackingSample,
     box_crop,
@@ -62,8 +67,8 @@ def test_symmetric_label_keeps_y_turns_z_to_the_camera_and_keeps_the_geometry():
     np.testing.assert_allclose(n2 @ Rc.T, n @ R.T, atol=1e-12)
     # any turn of the ground truth about y gives the same canonical label
     np.testing.assert_allclose(canonical_symmetric_rotation(R @ _ry(1.3), t), Rc, atol=1e-12)
-    assert is_symmetric(1) and is_symmetric(6, handle_visible=False) and not is_symmetric(6)
-    assert not is_symmetric(3) and not is_symmetric(5)
+    assert is_nocs_symmetric(1) and is_nocs_symmetric(6, handle_visible=False)
+    assert not is_nocs_symmetric(6) and not is_nocs_symmetric(3) and not is_nocs_symmetric(5)
 
 
 def test_closest_symmetric_rotation_minimises_the_angle_to_the_reference():
@@ -81,6 +86,7 @@ def test_tracking_labels_compose_back_to_the_ground_truth():
     pts = (rng.uniform(-0.5, 0.5, (4000, 3)) * size * 1.6) @ R.T + t
     sample = TrackingSample(pts.astype(np.float32), np.full_like(pts, 0.5, np.float32), 1, R, t,
                             size, symmetric=False)
+    assert sample.obj_id == 1
     ex = tracking_example(sample, rng, 128, rot_deg=15.0, trans_m=0.03, size_log=0.15)
     # the example does not carry the previous pose; recover it from the normalised points
     # instead via the labels' definition: prev R_d = R, t_prev + sigma R_prev t_d = t
@@ -123,60 +129,58 @@ def test_category_samples_reconstruct_the_observed_points(nocs_root):
         rec = np.linalg.norm(s.size) * s.nocs @ s.R.T + s.t
         # depth noise and 8-bit NOCS quantisation (1/255 of the diagonal) only
         assert np.median(np.abs(rec - s.points)) < 0.01, (s.prefix, s.inst_id)
-        assert s.symmetric == is_symmetric(s.class_id, s.handle_visible)
+        assert s.symmetric == is_nocs_symmetric(s.obj_id, s.handle_visible)
 
 
-def _cli(argv):
-    from ssconv_jax.cli import main
-
-    assert main(argv) == 0
+TINY_SETS = [f"model.backbone={TINY}", "model.n_points=64", "model.head=mlp", "model.head_hidden=[16]",
+             "model.grid=16", "train.steps=2", "train.batch_size=4", "train.log_every=1"]
 
 
-def _common(steps=2):
-    return ["--set", f"model.backbone={TINY}", "--set", "model.n_points=64", "--set", "model.head=mlp",
-            "--set", "model.head_hidden=[16]", "--set", "model.grid=16", "--set", f"train.steps={steps}",
-            "--set", "train.batch_size=4", "--set", "train.log_every=1", "--quiet"]
-
-
-def test_tracking_cli_train_and_evaluate(nocs_root, tmp_path):
+def test_tracking_train_and_evaluate(nocs_root, tmp_path):
     run = tmp_path / "trk"
-    _cli(["train", "--task", "tracking", "--dataset", str(nocs_root), "--out", str(run),
-          "--set", "model.voxel_size=0.09375"] + _common())
-    _cli(["evaluate", "--checkpoint", str(run), "--quiet"])
-    res = json.loads((run / "tracking_results.json").read_text())
-    assert res["fps"] > 0 and res["tracks"] > 0
+    spec = get_task("tracking")
+    cfg = apply_overrides(TrackingRunConfig(dataset=str(nocs_root)),
+                          TINY_SETS + ["model.voxel_size=0.09375"])
+    assert cfg.model.two_stage is False  # the tracking run's model default, kept by the overrides
+    spec.train(cfg, run, progress=False)
+    rep = spec.evaluate(run, progress=False)
+    assert "tracks over" in rep.text and "frames/s" in rep.text
+    res = json.loads((run / "eval" / f"{nocs_root.name}-real_test" / "tracking_results.json").read_text())
+    assert res["fps"] > 0 and res["tracks"] > 0 and res == rep.summary
     mean = res["metrics"]["mean"]
     assert 0.0 <= mean["5deg5cm"] <= 100.0 and 0.0 <= mean["IoU25"] <= 100.0
 
 
-def test_category_cli_one_stage_train_and_evaluate(nocs_root, tmp_path):
+def test_category_one_stage_train_and_evaluate(nocs_root, tmp_path):
     run = tmp_path / "cat"
-    _cli(["train", "--task", "category", "--dataset", str(nocs_root), "--out", str(run),
-          "--set", "model.voxel_size=0.03", "--set", "model.two_stage=false",
-          "--set", "eval_samples=8"] + _common())
-    cfg = json.loads((run / "config.json").read_text())["meta"]["run"]["model"]
-    assert len(cfg["size_ref"]) == len(cfg["object_ids"])  # class priors from the data
-    _cli(["evaluate", "--checkpoint", str(run), "--quiet"])
-    res = json.loads((run / "results.json").read_text())
+    spec = get_task("category")
+    cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)),
+                          TINY_SETS + ["model.voxel_size=0.03", "model.two_stage=false", "eval_samples=8"])
+    spec.train(cfg, run, progress=False)
+    meta = json.loads((run / "config.json").read_text())["meta"]
+    model = meta["run"]["model"]
+    assert len(model["size_ref"]) == len(model["object_ids"])  # class priors from the data
+    assert meta["given"]["model"]["size_ref"] == 0.1  # the given config is kept as given
+    rep = spec.evaluate(run, progress=False)
+    assert "mAP (%), exact oriented-box 3D IoU:" in rep.text and "legacy NOCS IoU" in rep.text
+    out = run / "eval" / f"{nocs_root.name}-real_test"
+    res = json.loads((out / "results.json").read_text())
     m = res["metrics"]
-    assert res["n_instances"] > 0 and (run / "ap_curves.png").exists()
+    assert res["n_instances"] > 0 and (out / "ap_curves.png").exists()
     assert set(m["mAP"]) >= {"IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm"}
 
 
 @pytest.mark.slow
-def test_category_cli_two_stage_train_resume_evaluate(nocs_root, tmp_path):
-    from ssconv_jax.pipelines.category_run import CategoryRunConfig, train_category
-    from ssconv_jax.pipelines.run_config import apply_overrides
+def test_category_two_stage_train_resume_evaluate(nocs_root, tmp_path):
+    from ssconv_jax.pipelines.category_run import train_category
 
     run = tmp_path / "cat2"
-    sets = _common(steps=3)[:-1] + ["--set", "model.voxel_size=0.03", "--set", "eval_samples=8"]
-    overrides = [v for k, v in zip(sets[::2], sets[1::2], strict=True)]
-    cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)), overrides)
+    cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)),
+                          TINY_SETS + ["train.steps=3", "model.voxel_size=0.03", "eval_samples=8"])
     first = train_category(cfg, run, progress=False, stop_after=2)  # interrupted after 2 of 3
     assert first["summary"]["steps"] == 2
-    _cli(["train", "--task", "category", "--dataset", str(nocs_root), "--out", str(run)] + sets
-         + ["--quiet"])  # resumes from the checkpoint at step 2
+    get_task("category").train(cfg, run, progress=False)  # resumes from the checkpoint at step 2
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     assert max(r["step"] for r in log if "step" in r) == 3
-    _cli(["evaluate", "--checkpoint", str(run), "--quiet"])
-    assert (run / "results.json").exists()
+    get_task("category").evaluate(run, progress=False)
+    assert (run / "eval" / f"{nocs_root.name}-real_test" / "results.json").exists()

@@ -13,7 +13,8 @@ import pytest
 
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.instance_task import MODEL_KEYS, eval_apply, instance_task
-from ssconv_jax.training.trainer import TrainConfig, Trainer
+from ssconv_jax.training.config import TrainConfig
+from ssconv_jax.training.loop import Trainer
 from tests.pose_helpers import surface_cloud, tiny_config
 
 

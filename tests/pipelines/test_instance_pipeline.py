@@ -1,5 +1,7 @@
-"""Instance pipeline: batches, augmentation, losses, train -> checkpoint -> resume, and the
-train / evaluate / predict commands on a BOP dataset written by another tool chain."""
+"""Instance pipeline: batches, augmentation, losses, train -> checkpoint -> resume (identical to
+an uninterrupted run; a changed config is refused, more steps extend the run), evaluation per
+dataset and split with the dataset's object names, and prediction from an RGB-D frame, on a BOP
+dataset written by another tool chain. One tiny run (module fixture) serves all checks."""
 
 import json
 
@@ -7,13 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import yaml
 
-from ssconv_jax.cli import main
-from ssconv_jax.core.checks import CapacityOverflowError
-from ssconv_jax.data.io.inputs import read_pose_json
+from ssconv_jax.data.io.inputs import cloud_from_rgbd
 from ssconv_jax.data.readers.bop import BopDataset
-from ssconv_jax.pipelines.instance_task import InstanceBatches, augment, check_overflow, vote_loss
+from ssconv_jax.pipelines.instance_run import InstanceRunConfig, predict_instance, train_instance
+from ssconv_jax.pipelines.instance_task import InstanceBatches, dataset_object_names, vote_loss
+from ssconv_jax.pipelines.registry import get_task
+from ssconv_jax.pipelines.run_config import apply_overrides
+from ssconv_jax.pipelines.scaffold import augment
+from ssconv_jax.training.checkpoints import restore_checkpoint
 from tests.foreign_bop import write_cube_bop_dataset
 from tests.pose_helpers import TINY_SPEC
 
@@ -73,87 +77,132 @@ def test_vote_loss_is_zero_for_perfect_votes(samples):
     assert float(vote_loss(jnp.asarray(votes) + 0.1, None, b, scale)) > 1e-3
 
 
-def test_check_overflow_raises():
-    check_overflow(3, {"overflow": 0.0})
-    with pytest.raises(CapacityOverflowError, match="step 7"):
-        check_overflow(7, {"overflow": 0.5})
+def test_object_names_come_from_the_dataset(foreign, tmp_path):
+    from ssconv_jax.data.synth.bop_scenes import generate_bop_dataset
+
+    # the foreign boxes are not LineMOD objects, although their ids are LineMOD ids
+    assert dataset_object_names(foreign) == {2: "obj_000002", 10: "obj_000010"}
+    generate_bop_dataset(tmp_path / "syn", 0, 0, (1, 2), workers=1, progress=False)
+    from ssconv_jax.data.synth.meshes import object_library
+
+    lib = object_library((1, 2))
+    assert dataset_object_names(tmp_path / "syn") == {1: lib[1].name, 2: lib[2].name}
+    # a LineMOD models_info (diameters of the 13-object protocol) gets the LineMOD names
+    from ssconv_jax.data.readers.linemod_meta import LINEMOD_DIAMETERS_MM, LINEMOD_NAMES
+
+    (tmp_path / "lm" / "models").mkdir(parents=True)
+    info = {str(o): {"diameter": d + 0.3} for o, d in LINEMOD_DIAMETERS_MM.items()}
+    (tmp_path / "lm" / "models" / "models_info.json").write_text(json.dumps(info))
+    assert dataset_object_names(tmp_path / "lm") == {o: LINEMOD_NAMES[o] for o in LINEMOD_DIAMETERS_MM}
 
 
-def _params_of(run_dir):
-    from ssconv_jax.training.trainer import restore_checkpoint
+# ------------------------------------------------------------------ one tiny run, many checks
+@pytest.fixture(scope="module")
+def runs(foreign, tmp_path_factory):
+    """4 steps trained uninterrupted ("full"), and ("split") a 3-step run interrupted after 2
+    steps, then resumed with train.steps raised to 4 (which extends it): the same 4 updates."""
+    base = tmp_path_factory.mktemp("instance_runs")
+    cfg = InstanceRunConfig.from_dict({**TINY_RUN, "dataset": str(foreign)})
+    full = train_instance(cfg, base / "full", progress=False)
+    short = apply_overrides(cfg, ["train.steps=3"])
+    first = train_instance(short, base / "split", progress=False, stop_after=2)
+    # the checks of a changed config run before any training (nothing compiles)
+    refused = {}
+    for name, sets in (("changed", ["train.lr=0.001", "n_model_points=16"]),
+                       ("fewer_steps", ["train.steps=2"])):
+        with pytest.raises(ValueError) as e:
+            train_instance(apply_overrides(short, sets), base / "split", progress=False)
+        refused[name] = str(e.value)
+    second = train_instance(cfg, base / "split", progress=False)
+    return {"config": cfg, "full": base / "full", "split": base / "split", "refused": refused,
+            "summaries": (full["summary"], first["summary"], second["summary"])}
 
-    return restore_checkpoint(run_dir / "checkpoints")
 
-
-def test_train_resume_evaluate_predict_cli(foreign, tmp_path, capsys):
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(yaml.safe_dump(TINY_RUN))
-    base = ["train", "--config", str(cfg), "--dataset", str(foreign), "--quiet"]
-    # uninterrupted 4 steps
-    assert main(base + ["--out", str(tmp_path / "full")]) == 0
-    # interrupted after 2 steps, then resumed to 4
-    from ssconv_jax.pipelines.instance_run import InstanceRunConfig, train_instance
-
-    run = InstanceRunConfig.from_dict({**TINY_RUN, "dataset": str(foreign)})
-    first = train_instance(run, tmp_path / "split", progress=False, stop_after=2)
-    assert first["summary"]["compile_count"] == 1  # no recompilation after the first step
-    assert main(base + ["--out", str(tmp_path / "split")]) == 0
-    a, b = _params_of(tmp_path / "full"), _params_of(tmp_path / "split")
+def test_resumed_and_extended_run_equals_the_uninterrupted_one(runs):
+    full, first, second = runs["summaries"]
+    assert first["compile_count"] == 1  # no recompilation after the first step
+    assert first["steps"] == 2 and not first["completed"]
+    assert second["steps"] == 4 and second["steps_this_call"] == 2 and second["completed"]
+    a, b = restore_checkpoint(runs["full"] / "checkpoints"), restore_checkpoint(runs["split"] / "checkpoints")
     assert int(a["step"]) == int(b["step"]) == 4
-    for x, y in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"]), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
-    for x, y in zip(jax.tree.leaves(a["batch_stats"]), jax.tree.leaves(b["batch_stats"]), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
-    run_dir = tmp_path / "full"
+    for key in ("params", "batch_stats"):
+        for x, y in zip(jax.tree.leaves(a[key]), jax.tree.leaves(b[key]), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+def test_run_files(runs):
+    run_dir = runs["full"]
     assert (run_dir / "training.png").stat().st_size > 0
     log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
     assert {"add1", "add2", "rot_deg", "trans_mm", "overflow"} <= set(log[0])
+    meta = json.loads((run_dir / "config.json").read_text())["meta"]
+    assert meta["task"] == "instance"
+    assert meta["given"]["objects"] is None and meta["run"]["objects"] == [2, 10]  # resolved
+    assert meta["given"]["model"]["input_capacity"] is None and meta["run"]["model"]["input_capacity"]
 
-    # evaluate on the foreign test split through the CLI
-    capsys.readouterr()
-    assert main(["evaluate", "--checkpoint", str(run_dir), "--dataset", str(foreign),
-                 "--split", "test", "--which", "latest", "--quiet"]) == 0
-    text = capsys.readouterr().out
-    assert "mean ADD(-S) accuracy" in text and "benchvise" in text and "eggbox" in text
-    res = json.loads((run_dir / "results.json").read_text())
+
+def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign):
+    spec = get_task("instance")
+    run_dir = runs["full"]
+    # batch_size 1: the shape of predict_instance, so both share one compiled apply
+    rep = spec.evaluate(run_dir, dataset=str(foreign), split="test", which="latest", progress=False,
+                        batch_size=1)
+    assert "mean ADD(-S) accuracy" in rep.text and rep.text.startswith(f"\n{foreign} / test")
+    assert "obj_000002" in rep.text and "benchvise" not in rep.text  # no LineMOD guess
+    test_dir = run_dir / "eval" / f"{foreign.name}-test"
+    res = json.loads((test_dir / "results.json").read_text())
     assert len(res["rows"]) == 6 and all(np.isfinite(r["error"]) for r in res["rows"])
+    assert (test_dir / "results_bop.csv").exists() and rep.summary["n_test"] == 6
+    before = (test_dir / "results.json").read_text()
+    spec.evaluate(run_dir, split="train", objects=(10,), which="latest", progress=False, batch_size=1)
+    train_res = json.loads((run_dir / "eval" / f"{foreign.name}-train" / "results.json").read_text())
+    assert {r["obj_id"] for r in train_res["rows"]} == {10}
+    assert (test_dir / "results.json").read_text() == before  # another split: not overwritten
+    with pytest.raises(ValueError, match="objects"):
+        spec.evaluate(run_dir, objects=(5,), which="latest", progress=False)
 
-    # predict from an RGB-D frame + mask of the foreign test split
+
+def test_predict_from_an_rgbd_frame(runs, foreign):
     scene = foreign / "test" / "000001"
-    out = tmp_path / "pose.json"
-    assert main(["predict", "--checkpoint", str(run_dir), "--which", "latest",
-                 "--depth", str(scene / "depth" / "000000.png"),
-                 "--mask", str(scene / "mask_visib" / "000000_000000.png"),
-                 "--rgb", str(scene / "rgb" / "000000.png"),
-                 "--camera", str(foreign / "camera.json"), "--obj-id", "10", "--out", str(out)]) == 0
-    pose = read_pose_json(out)
-    R = np.asarray(pose["R"])
+    points, rgb = cloud_from_rgbd(scene / "rgb" / "000000.png", scene / "depth" / "000000.png",
+                                  scene / "mask_visib" / "000000_000000.png", foreign / "camera.json")
+    out = predict_instance(runs["full"], points, rgb, obj_id=10, which="latest")
+    R = np.asarray(out["R"])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
-    assert np.linalg.norm(pose["t"]) > 0.2  # in front of the camera, metres
+    assert np.linalg.norm(out["t"]) > 0.2  # in front of the camera, metres
     with pytest.raises(ValueError, match="obj_id"):
-        main(["predict", "--checkpoint", str(run_dir), "--which", "latest",
-              "--depth", str(scene / "depth" / "000000.png"),
-              "--mask", str(scene / "mask_visib" / "000000_000000.png"),
-              "--camera", str(foreign / "camera.json"), "--obj-id", "5"])
+        predict_instance(runs["full"], points, rgb, obj_id=5, which="latest")
+
+
+def test_resume_refuses_other_settings_and_more_steps_extend_the_run(runs):
+    changed = runs["refused"]["changed"]
+    assert "train.lr: saved 0.01, given 0.001" in changed and "n_model_points: saved 32, given 16" in changed
+    assert "train.steps: saved 3, given 2" in runs["refused"]["fewer_steps"]
+    log = [json.loads(x) for x in (runs["split"] / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+    # the run keeps what it resolved (capacities, object ids): the same network as before
+    meta = json.loads((runs["split"] / "config.json").read_text())["meta"]
+    assert meta["run"]["model"] == runs["summaries"][1]["config"]["model"]
+    assert meta["given"]["train"]["steps"] == 4 and meta["run"]["train"]["steps"] == 4
 
 
 @pytest.mark.slow
-def test_demo_end_to_end_tiny(tmp_path, capsys):
-    """The demo command with a tiny schedule: data generation, training, evaluation, table."""
-    args = ["demo", "--out", str(tmp_path / "demo"), "--quiet",
-            "--set", "train.steps=6", "--set", "train.batch_size=4", "--set", "train.eval_every=3",
-            "--set", "train.checkpoint_every=3", "--set", "model.n_points=64"]
-    from ssconv_jax.pipelines import instance_run
+def test_demo_end_to_end_tiny(tmp_path):
+    """The demo with a tiny schedule: data generation, training, evaluation, table."""
+    import dataclasses
 
-    old = instance_run.PRESETS["cpu"]["synth"]
-    instance_run.PRESETS["cpu"]["synth"] = dict(old, n_train=6, n_test=2, objects=(1, 2), workers=1)
-    try:
-        assert main(args) == 0
-    finally:
-        instance_run.PRESETS["cpu"]["synth"] = old
-    out = capsys.readouterr().out
-    assert "mean ADD(-S) accuracy" in out and "mug" in out
+    from ssconv_jax.pipelines.instance_run import demo_instance
+    from ssconv_jax.pipelines.presets import instance_cpu
+
+    preset = instance_cpu()
+    preset = dataclasses.replace(preset, data=dataclasses.replace(
+        preset.data, n_train=6, n_test=2, objects=(1, 2), workers=1),
+        run=dataclasses.replace(preset.run, objects=(1, 2)))
+    rep = demo_instance(tmp_path / "demo", preset, progress=False, overrides=[
+        "train.steps=6", "train.batch_size=4", "train.eval_every=3", "train.checkpoint_every=3",
+        "model.n_points=64"])
+    assert "mean ADD(-S) accuracy" in rep.text and "mug" in rep.text and "time: data" in rep.text
     summary = json.loads((tmp_path / "demo" / "demo_summary.json").read_text())
     assert summary["n_test"] == 4 and 0.0 <= summary["mean_accuracy"] <= 1.0
     assert (tmp_path / "demo" / "run" / "training.png").exists()

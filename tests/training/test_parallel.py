@@ -1,7 +1,11 @@
 """Data parallelism: the same Trainer on 1 and 2 (simulated CPU) devices gives the same run.
 
-jax is already initialised with one CPU device in the pytest process, so the 2-device run is a
-subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` executing this file.
+jax is already initialised with one CPU device in the pytest process, so the 2-device runs are
+one subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` executing this file; it
+runs every check and writes one JSON that the tests read (module-scoped fixture). To keep it
+cheap, the 1- and 2-device runs share one instance task (its jitted init compiles once), the
+resumed run reuses the stopped run's Trainer (one compilation), and XLA compiles without backend
+optimisation (a few tiny steps: compilation is nearly all the time).
 """
 
 from __future__ import annotations
@@ -12,20 +16,31 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+from ssconv_jax.models.instance import InstancePoseNet
+from ssconv_jax.pipelines.instance_run import InstanceRunConfig
+from ssconv_jax.pipelines.instance_task import instance_task
+from ssconv_jax.pipelines.run_config import apply_overrides
+from ssconv_jax.training.config import TrainConfig
+from ssconv_jax.training.loop import Trainer, train
+from ssconv_jax.training.parallel import make_mesh, shard_batch
+from tests.pose_helpers import N_POINTS, surface_cloud, tiny_config
+from tests.training.tiny_regression import TASK
+from tests.training.tiny_regression import batch_fn as regression_batches
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
 BATCH = 4
+#: the subprocess's XLA flags: 2 host devices; no backend optimisation (compiles much faster)
+SUBPROCESS_XLA_FLAGS = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
 
 
 def batch_fn(step: int) -> dict:
     """Posed tiny-object clouds (two objects, random rotations); a pure function of the step."""
-    from scipy.spatial.transform import Rotation
-
-    from tests.pose_helpers import N_POINTS, surface_cloud
-
     rng = np.random.default_rng(step)
     out = {k: [] for k in ("points", "rgb", "R", "t", "model_points")}
     for _ in range(BATCH):
@@ -43,18 +58,14 @@ def batch_fn(step: int) -> dict:
     return b
 
 
-def _run(devices: int) -> dict:
-    """Train the tiny one-stage instance net (batch norm, dropout, vote loss) on ``devices``."""
-    import jax
-
-    from ssconv_jax.models.instance import InstancePoseNet
-    from ssconv_jax.pipelines.instance_task import instance_task
-    from ssconv_jax.training.parallel import shard_batch
-    from ssconv_jax.training.trainer import TrainConfig, Trainer
-    from tests.pose_helpers import tiny_config
-
+def _instance_task():
+    """The tiny one-stage instance net (batch norm, dropout, vote loss) as a task."""
     net = InstancePoseNet(tiny_config(head="equivariant", bn_momentum=0.9, two_stage=False))
-    task = instance_task(net, vote_weight=1.0)
+    return instance_task(net, vote_weight=1.0)
+
+
+def _run(devices: int, task) -> dict:
+    """Train ``task`` on ``devices`` devices."""
     cfg = TrainConfig(steps=STEPS, batch_size=BATCH, lr=0.01, out_dir=None, progress=False,
                       devices=devices)
     losses = []
@@ -76,9 +87,6 @@ def _run(devices: int) -> dict:
 
 
 def _divisibility_errors() -> list[str]:
-    from ssconv_jax.training.parallel import make_mesh, shard_batch
-    from ssconv_jax.training.trainer import TrainConfig, Trainer
-
     errors = []
     for attempt in (lambda: shard_batch({"x": np.zeros((3, 2))}, make_mesh(2)),
                     lambda: Trainer(None, TrainConfig(batch_size=3, devices=2, out_dir=None))):
@@ -91,20 +99,16 @@ def _divisibility_errors() -> list[str]:
 
 
 def _resume_on_two_devices(tmp: Path) -> dict:
-    """Interrupted + resumed on 2 devices (checkpoint restored onto the mesh) vs uninterrupted."""
-    import jax
-    from tests.training.test_trainer import TASK
-    from tests.training.test_trainer import batch_fn as regression_batches
-
-    from ssconv_jax.training.trainer import TrainConfig, train
+    """Stopped + resumed on 2 devices (checkpoint restored onto the mesh) vs uninterrupted."""
 
     def cfg(out):
-        return TrainConfig(steps=6, batch_size=16, out_dir=str(tmp / out), progress=False, devices=2,
-                           checkpoint_every=3)
+        return TrainConfig(steps=6, batch_size=16, out_dir=out and str(tmp / out), progress=False,
+                           devices=2, checkpoint_every=3)
 
-    full, _ = train(TASK, cfg("full"), regression_batches)
-    train(TASK, cfg("split"), regression_batches, stop_after=3)
-    resumed, summary = train(TASK, cfg("split"), regression_batches)
+    full, _ = train(TASK, cfg(None), regression_batches)
+    split = Trainer(TASK, cfg("split"))  # one compilation for both calls
+    split.train(regression_batches, stop_after=3)
+    resumed, summary = split.train(regression_batches)
     diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
                for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True))
     return {"steps_this_call": summary["steps_this_call"], "max_param_diff": diff,
@@ -112,9 +116,9 @@ def _resume_on_two_devices(tmp: Path) -> dict:
 
 
 def main(out_path: str):
-    import jax
-
-    result = {"n_devices": jax.device_count(), "one": _run(1), "two": _run(2),
+    """Every check, in the subprocess with 2 devices."""
+    task = _instance_task()  # shared: its jitted init is compiled once for both runs
+    result = {"n_devices": jax.device_count(), "one": _run(1, task), "two": _run(2, task),
               "divisibility_errors": _divisibility_errors(),
               "resume": _resume_on_two_devices(Path(out_path).parent)}
     Path(out_path).write_text(json.dumps(result))
@@ -123,7 +127,7 @@ def main(out_path: str):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("parallel") / "result.json"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS=SUBPROCESS_XLA_FLAGS, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, __file__, str(out)], env=env, cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
@@ -159,12 +163,6 @@ def test_batch_not_divisible_by_devices_is_a_clear_error(runs):
 
 
 def test_device_count_checks_and_cli_override():
-    import jax
-
-    from ssconv_jax.pipelines.instance_run import InstanceRunConfig, apply_overrides
-    from ssconv_jax.training.parallel import make_mesh
-    from ssconv_jax.training.trainer import TrainConfig
-
     with pytest.raises(ValueError, match="devices: asked for"):
         make_mesh(jax.device_count() + 1)
     with pytest.raises(ValueError, match="TrainConfig.devices"):

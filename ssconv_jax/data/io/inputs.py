@@ -8,13 +8,13 @@ naming the file; bad arguments raise ValueError naming the argument.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 
 import numpy as np
 from PIL import Image
 
+from ssconv_jax.common.jsonio import jsonable, write_json
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.sample import check_choice, depth_to_points, read_json, read_png
 
@@ -388,22 +388,6 @@ def cloud_from_rgbd(rgb_path, depth_path, mask_path, K, depth_scale: float | Non
 POSE_KEYS = ("R", "t_m", "t_mm", "cam_R_m2c", "cam_t_m2c")
 
 
-def _json_value(x):
-    if isinstance(x, dict):
-        return {str(k): _json_value(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_value(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_value(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
-
-
 def write_pose_json(path: str | os.PathLike, R, t, extra: dict | None = None) -> None:
     """Write a model-to-camera pose (t in metres) as JSON::
 
@@ -411,7 +395,7 @@ def write_pose_json(path: str | os.PathLike, R, t, extra: dict | None = None) ->
          "cam_R_m2c": 9 numbers row-major, "cam_t_m2c": mm (BOP style), **extra}
 
     ``extra`` (obj_id, time, model info, ...) must not reuse those keys; numpy values are
-    converted.
+    converted and non-finite numbers written as null (:mod:`ssconv_jax.common.jsonio`).
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
@@ -426,9 +410,8 @@ def write_pose_json(path: str | os.PathLike, R, t, extra: dict | None = None) ->
         raise ValueError(f"extra: keys {clash} are reserved for the pose")
     doc = {"R": R.tolist(), "t_m": t.tolist(), "t_mm": (t * 1000.0).tolist(),
            "cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": (t * 1000.0).tolist()}
-    doc.update(_json_value(extra))
-    with open(path, "w") as fh:
-        json.dump(doc, fh, indent=1, allow_nan=False)
+    doc.update(jsonable(extra))
+    write_json(path, doc, indent=1)
 
 
 def read_pose_json(path: str | os.PathLike) -> dict:

@@ -29,6 +29,7 @@ from ssconv_jax.data.sample import (
     as_matrix,
     check_choice,
     check_rotation,
+    int_keyed,
     make_sample,
     read_json,
     read_ply_vertices_mm,
@@ -48,21 +49,9 @@ class BopAnnotation:
     t: np.ndarray
 
 
-def _int_keys(d, path: str, what: str) -> dict[int, object]:
-    if not isinstance(d, dict):
-        raise DatasetFormatError(path, f"{what}: expected a JSON object, got {type(d).__name__}")
-    out = {}
-    for k, v in d.items():
-        try:
-            out[int(k)] = v
-        except (TypeError, ValueError):
-            raise DatasetFormatError(path, f"{what}: key {k!r} is not an integer") from None
-    return out
-
-
 def read_models_info(path: str) -> dict[int, dict]:
     """``models_info.json`` as {obj_id: entry}; every entry must have a positive ``diameter``."""
-    info = _int_keys(read_json(path), path, "models_info")
+    info = int_keyed(read_json(path), path, "models_info")
     for obj_id, entry in info.items():
         if not isinstance(entry, dict) or "diameter" not in entry:
             raise DatasetFormatError(path, f"object {obj_id}: missing key 'diameter'")
@@ -75,14 +64,16 @@ def read_models_info(path: str) -> dict[int, dict]:
     return info
 
 
-def is_symmetric(entry: dict) -> bool:
-    """Whether a models_info entry declares any (discrete or continuous) symmetry."""
-    return bool(entry.get("symmetries_continuous")) or bool(entry.get("symmetries_discrete"))
+def has_symmetry(models_info_entry: dict) -> bool:
+    """Whether a BOP ``models_info.json`` entry declares any (discrete or continuous) symmetry
+    (``symmetries_continuous`` / ``symmetries_discrete`` non-empty)."""
+    return (bool(models_info_entry.get("symmetries_continuous"))
+            or bool(models_info_entry.get("symmetries_discrete")))
 
 
 def read_scene_gt(path: str, scene_id: int) -> dict[int, list[BopAnnotation]]:
     """``scene_gt.json`` as {im_id: [annotation, ...]} with checked shapes."""
-    raw = _int_keys(read_json(path), path, "scene_gt")
+    raw = int_keyed(read_json(path), path, "scene_gt")
     out = {}
     for im_id, entries in raw.items():
         if not isinstance(entries, list):
@@ -109,7 +100,7 @@ def read_scene_gt(path: str, scene_id: int) -> dict[int, list[BopAnnotation]]:
 
 def read_scene_camera(path: str) -> dict[int, tuple[np.ndarray, float]]:
     """``scene_camera.json`` as {im_id: (K (3, 3), depth_scale)}."""
-    raw = _int_keys(read_json(path), path, "scene_camera")
+    raw = int_keyed(read_json(path), path, "scene_camera")
     out = {}
     for im_id, e in raw.items():
         if not isinstance(e, dict) or "cam_K" not in e:
@@ -172,7 +163,7 @@ class BopDataset(ObjectDataset):
             info = None
             if min_visib_fract > 0:
                 info_path = os.path.join(sdir, "scene_gt_info.json")
-                info = _int_keys(read_json(info_path), info_path, "scene_gt_info")
+                info = int_keyed(read_json(info_path), info_path, "scene_gt_info")
             for im_id, anns in sorted(gts.items()):
                 if im_id not in cams:
                     raise DatasetFormatError(os.path.join(sdir, "scene_camera.json"),
@@ -204,7 +195,7 @@ class BopDataset(ObjectDataset):
             pts = read_ply_vertices_mm(os.path.join(self.models_dir, f"obj_{obj_id:06d}.ply"))
             pts.setflags(write=False)
             self._models[obj_id] = ObjectModelInfo(obj_id, pts, float(entry["diameter"]) / 1000.0,
-                                                   is_symmetric(entry))
+                                                   has_symmetry(entry))
         return self._models[obj_id]
 
     def camera(self, scene_id: int, im_id: int) -> tuple[np.ndarray, float]:

@@ -27,6 +27,7 @@ from ssconv_jax.data.sample import (
     as_matrix,
     check_choice,
     check_rotation,
+    int_keyed,
     make_sample,
     read_ply_vertices_mm,
     read_png,
@@ -48,15 +49,6 @@ def read_frame_list(path: str) -> list[int]:
                 raise DatasetFormatError(path, f"line {n}: {s!r} is not a frame number")
             out.append(int(s))
     return out
-
-
-def _int_keyed(d, path: str, what: str) -> dict[int, object]:
-    if not isinstance(d, dict):
-        raise DatasetFormatError(path, f"{what}: expected a mapping at the top level")
-    try:
-        return {int(k): v for k, v in d.items()}
-    except (TypeError, ValueError):
-        raise DatasetFormatError(path, f"{what}: keys must be frame numbers") from None
 
 
 class LinemodDataset(ObjectDataset):
@@ -84,7 +76,7 @@ class LinemodDataset(ObjectDataset):
         self.on_empty = on_empty
         self.symmetric_ids = frozenset(int(i) for i in symmetric_ids)
         info_path = os.path.join(self.root, "models", "models_info.yml")
-        self.models_info = _int_keyed(read_yaml(info_path), info_path, "models_info")
+        self.models_info = int_keyed(read_yaml(info_path), info_path, "models_info")
         self.index: list[tuple[int, int, int]] = []  # (obj_id, frame, gt index)
         self._gt: dict[int, dict] = {}
         self._cam: dict[int, dict] = {}
@@ -100,9 +92,9 @@ class LinemodDataset(ObjectDataset):
                 raise DatasetFormatError(folder, f"data folder of object {obj_id} not found")
             frames = read_frame_list(os.path.join(folder, f"{split}.txt"))
             gt_path = os.path.join(folder, "gt.yml")
-            gt = _int_keyed(read_yaml(gt_path), gt_path, "gt.yml")
+            gt = int_keyed(read_yaml(gt_path), gt_path, "gt.yml")
             info_yml = os.path.join(folder, "info.yml")
-            info = _int_keyed(read_yaml(info_yml), info_yml, "info.yml")
+            info = int_keyed(read_yaml(info_yml), info_yml, "info.yml")
             cams, poses = {}, {}
             for frame in frames:
                 poses[frame] = self._pick(gt, frame, obj_id, gt_path)

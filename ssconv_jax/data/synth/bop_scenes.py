@@ -11,7 +11,6 @@ splits never share a stream (their poses are different draws).
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 import os
 import time
@@ -19,16 +18,14 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import trimesh
-from PIL import Image
 from tqdm import tqdm
 
+from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.synth import render as rd
 from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object, object_library, write_models
 from ssconv_jax.data.synth.poses import random_rotation, sample_pose
-
-SPLITS = ("train", "test")
-_SPLIT_CODE = {"train": 0, "test": 1}
+from ssconv_jax.data.synth.scene_parts import lerp_weights, random_primitive, save_png
+from ssconv_jax.data.synth.seeding import SPLIT_CODE, SPLITS
 
 
 @dataclass(frozen=True)
@@ -75,20 +72,8 @@ class SynthFrame:
 
 def frame_rng(seed: int, split: str, obj_id: int, im_id: int) -> np.random.Generator:
     """The generator of one frame (independent streams per split, object and image)."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), _SPLIT_CODE[split],
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_CODE[split],
                                                          int(obj_id), int(im_id)]))
-
-
-def _primitive(rng: np.random.Generator) -> rd.Geometry:
-
-    if rng.random() < 0.5:
-        mesh = trimesh.creation.box(extents=rng.uniform(0.03, 0.09, size=3))
-    else:
-        mesh = trimesh.creation.cylinder(radius=rng.uniform(0.015, 0.04),
-                                         height=rng.uniform(0.04, 0.12), sections=20)
-    base = rng.uniform(0.1, 0.95, size=3)
-    colors = np.clip(base + rng.uniform(-0.05, 0.05, size=(len(mesh.faces), 3)), 0, 1)
-    return rd.Geometry(mesh.vertices, mesh.faces, colors.astype(np.float32))
 
 
 def _radius(geom: rd.Geometry) -> float:
@@ -110,13 +95,13 @@ def _clutter(rng, obj_id, t, radius, config: SynthConfig) -> list[rd.Instance]:
         if rng.random() < 0.6:
             geom = rd.Geometry.from_object(get_object(int(rng.choice(others))))
         else:
-            geom = _primitive(rng)
+            geom = random_primitive(rng)
         r = _radius(geom)
         c = t + _lateral(rng, t) * (radius + r) * rng.uniform(1.05, 1.6)
         c = c + t / np.linalg.norm(t) * rng.uniform(-0.1, 0.1)
         out.append(rd.Instance(geom, random_rotation(rng), c))
     if rng.random() < config.p_occluder:
-        geom = _primitive(rng)
+        geom = random_primitive(rng)
         r = _radius(geom)
         gap = rng.uniform(0.02, 0.15)
         depth = np.linalg.norm(t) - radius - r - gap
@@ -134,21 +119,11 @@ def _background(rng, camera: rd.Camera, t, radius) -> rd.BackgroundPlane:
     normal /= np.linalg.norm(normal)
     point = t + view * (radius + rng.uniform(0.02, 0.3))
     coarse = rng.uniform(0.15, 0.85, size=(4, 5, 3)) * rng.uniform(0.5, 1.0, size=3)
-    rows = _lerp_weights(camera.height, 4) @ coarse.astype(np.float32).reshape(4, 15)
-    tex = (rows.reshape(-1, 5, 3).transpose(0, 2, 1) @ _lerp_weights(camera.width, 5).T)
+    rows = lerp_weights(camera.height, 4) @ coarse.astype(np.float32).reshape(4, 15)
+    tex = (rows.reshape(-1, 5, 3).transpose(0, 2, 1) @ lerp_weights(camera.width, 5).T)
     tex = tex.transpose(0, 2, 1)
     tex += (rng.random(tex.shape, dtype=np.float32) - np.float32(0.5)) * np.float32(0.08)
     return rd.BackgroundPlane(point, normal, np.clip(tex, 0, 1))
-
-
-def _lerp_weights(n_out: int, n_in: int) -> np.ndarray:
-    """(n_out, n_in) float32 linear-interpolation weights from n_in samples to n_out pixels."""
-    x = np.linspace(0.0, n_in - 1.0, n_out)
-    i0 = np.minimum(np.floor(x).astype(int), n_in - 2)
-    w = np.zeros((n_out, n_in), dtype=np.float32)
-    w[np.arange(n_out), i0] = 1.0 - (x - i0)
-    w[np.arange(n_out), i0 + 1] = x - i0
-    return w
 
 
 def render_frame(
@@ -207,10 +182,6 @@ def gt_info(mask: np.ndarray, mask_visib: np.ndarray, depth: np.ndarray) -> dict
     }
 
 
-def _save_png(path: str, array: np.ndarray) -> None:
-    Image.fromarray(array).save(path, compress_level=1)
-
-
 def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera,
                 pool: ThreadPoolExecutor | None = None) -> tuple:
     """Write one frame's images; return its (scene_camera, scene_gt, scene_gt_info) entries.
@@ -222,9 +193,9 @@ def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera
 
     def save(path, array):
         if pool is None:
-            _save_png(path, array)
+            save_png(path, array)
         else:
-            futures.append(pool.submit(_save_png, path, array))
+            futures.append(pool.submit(save_png, path, array))
 
     save(os.path.join(scene_dir, "rgb", f"{im_id:06d}.png"), frame.rgb)
     save(os.path.join(scene_dir, "depth", f"{im_id:06d}.png"), frame.depth)
@@ -244,11 +215,6 @@ def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera
     if pool is not None:
         return cam, gts, infos, futures
     return cam, gts, infos
-
-
-def _write_json(path: str, obj) -> None:
-    with open(path, "w") as fh:
-        json.dump(obj, fh, indent=1)
 
 
 def _scene_job(args) -> dict:
@@ -312,10 +278,10 @@ def generate_bop_dataset(
         camera = replace(camera, depth_scale=float(depth_scale))
     out_dir = os.fspath(out_dir)
     write_models(os.path.join(out_dir, "models"), models)
-    _write_json(os.path.join(out_dir, "camera.json"), {
+    write_json(os.path.join(out_dir, "camera.json"), {
         "cx": float(camera.K[0, 2]), "cy": float(camera.K[1, 2]),
         "depth_scale": camera.depth_scale, "fx": float(camera.K[0, 0]),
-        "fy": float(camera.K[1, 1]), "height": camera.height, "width": camera.width})
+        "fy": float(camera.K[1, 1]), "height": camera.height, "width": camera.width}, indent=1)
 
     counts = {"train": int(n_train), "test": int(n_test)}
     jobs = []
@@ -359,9 +325,9 @@ def generate_bop_dataset(
         def ordered(d):
             return {k: d[k] for k in sorted(d, key=int)}
 
-        _write_json(os.path.join(scene_dir, "scene_camera.json"), ordered(acc["camera"]))
-        _write_json(os.path.join(scene_dir, "scene_gt.json"), ordered(acc["gt"]))
-        _write_json(os.path.join(scene_dir, "scene_gt_info.json"), ordered(acc["gt_info"]))
+        write_json(os.path.join(scene_dir, "scene_camera.json"), ordered(acc["camera"]), indent=1)
+        write_json(os.path.join(scene_dir, "scene_gt.json"), ordered(acc["gt"]), indent=1)
+        write_json(os.path.join(scene_dir, "scene_gt_info.json"), ordered(acc["gt_info"]), indent=1)
     seconds = time.perf_counter() - t0
     return {"root": out_dir, "objects": list(obj_ids), "frames": {s: counts[s] * len(obj_ids)
             for s in SPLITS}, "seconds": seconds,

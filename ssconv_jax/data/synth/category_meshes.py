@@ -27,18 +27,15 @@ from functools import lru_cache
 import numpy as np
 import trimesh
 
-from ssconv_jax.data.readers.nocs import NOCS_CLASSES, NOCS_SYMMETRIC
-from ssconv_jax.data.synth.meshes import _Part, assemble_parts, box, cylinder, revolved, torus
-
-#: Class ids of the six categories.
-CATEGORY_IDS: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+from ssconv_jax.data.readers.nocs import NOCS_CLASS_IDS, NOCS_CLASSES, NOCS_SYMMETRIC
+from ssconv_jax.data.synth.meshes import Part, assemble_parts, box, cylinder, revolved, torus
+from ssconv_jax.data.synth.seeding import SPLIT_CODE
 
 #: Longest edge of a category mesh, metres (coarser than the instance library: faster to render).
 CATEGORY_MAX_EDGE = 0.02
 
 # the library builds z up; NOCS is y up: rotate -90 degrees about x (z -> y, y -> -z, x fixed)
 _Z_TO_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-_SPLIT_CODE = {"train": 0, "test": 1}
 
 
 @dataclass(frozen=True, eq=False)  # compared and hashed by identity (holds arrays)
@@ -126,8 +123,8 @@ def _bottle(rng):
             + [[neck, neck_start], [neck, height - cap_h * 0.5], [0, height - cap_h * 0.5]])
     cap_r = neck * rng.uniform(1.05, 1.25)
     cap = [[0, height - cap_h], [cap_r, height - cap_h], [cap_r, height], [0, height]]
-    return [_Part(*revolved(prof), _color(rng), _pattern(rng)),
-            _Part(*revolved(cap, sections=24), _color(rng))], ()
+    return [Part(*revolved(prof), _color(rng), _pattern(rng)),
+            Part(*revolved(cap, sections=24), _color(rng))], ()
 
 
 def _bowl(rng):
@@ -143,8 +140,8 @@ def _bowl(rng):
     outer = [[0, 0], [foot, 0]] + np.stack([r, z], 1).tolist()
     floor = foot_h + wall * 1.5
     inner = np.stack([r - wall, np.maximum(z, floor)], 1)[::-1].tolist()
-    return [_Part(*revolved(outer + inner + [[0, floor]], sections=40), _color(rng),
-                  _pattern(rng))], ()
+    return [Part(*revolved(outer + inner + [[0, floor]], sections=40), _color(rng),
+                 _pattern(rng))], ()
 
 
 def _can(rng):
@@ -153,7 +150,7 @@ def _can(rng):
     b = rng.uniform(0.003, 0.006)  # bevel
     prof = [[0, 0], [radius - b, 0], [radius, b], [radius, height - b], [radius - b, height],
             [radius - 2 * b, height], [radius - 2 * b, height - b], [0, height - b]]
-    return [_Part(*revolved(prof, sections=40), _color(rng), _pattern(rng))], ()
+    return [Part(*revolved(prof, sections=40), _color(rng), _pattern(rng))], ()
 
 
 def _mug(rng):
@@ -175,8 +172,8 @@ def _mug(rng):
     hv, hf = torus(major, tube, at=(r_out + major - dip, 0.0, 0.0),
                    rot=trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
     hv = hv * np.array([1.0, 1.0, stretch]) + np.array([0.0, 0.0, zc])
-    return [_Part(*revolved(body, sections=40), _color(rng), _pattern(rng)),
-            _Part(hv, hf, _color(rng))], (1,)
+    return [Part(*revolved(body, sections=40), _color(rng), _pattern(rng)),
+            Part(hv, hf, _color(rng))], (1,)
 
 
 def _laptop(rng):
@@ -198,13 +195,13 @@ def _laptop(rng):
         return (v + centre) @ rot.T + hinge, f
 
     return [
-        _Part(*box((width, depth, base_t), at=(0.0, 0.0, base_t / 2)), shell),
-        _Part(*box((width * 0.85, depth * 0.45, 0.002), at=(0.0, depth * 0.1, base_t + 0.0005)),
-              dark),
-        _Part(*on_screen((width * rng.uniform(0.97, 1.0), screen_l, screen_t),
-                         (0.0, -screen_l / 2, screen_t / 2)), shell),
-        _Part(*on_screen((width * 0.9, screen_l * 0.85, 0.002), (0.0, -screen_l * 0.52, 0.0)),
-              dark),
+        Part(*box((width, depth, base_t), at=(0.0, 0.0, base_t / 2)), shell),
+        Part(*box((width * 0.85, depth * 0.45, 0.002), at=(0.0, depth * 0.1, base_t + 0.0005)),
+             dark),
+        Part(*on_screen((width * rng.uniform(0.97, 1.0), screen_l, screen_t),
+                        (0.0, -screen_l / 2, screen_t / 2)), shell),
+        Part(*on_screen((width * 0.9, screen_l * 0.85, 0.002), (0.0, -screen_l * 0.52, 0.0)),
+             dark),
     ], ()
 
 
@@ -222,17 +219,17 @@ def _camera(rng):
     top_w = width * rng.uniform(0.2, 0.4)
     side = 1.0 if rng.random() < 0.5 else -1.0
     return [
-        _Part(*box((width, depth, height)), body),
-        _Part(*cylinder(lens_r, lens_l + 0.004, at=(lens_x, front - lens_l / 2 + 0.002, lens_z),
-                        rot=rot_y), metal, "bands"),
-        _Part(*cylinder(lens_r * 0.7, 0.004, at=(lens_x, front - lens_l - 0.001, lens_z),
-                        rot=rot_y), (20, 20, 30)),
-        _Part(*box((top_w, depth * 0.7, height * 0.2),
-                   at=(-side * width * 0.2, 0.0, height * 0.58)), _color(rng)),
-        _Part(*cylinder(0.006, 0.008, at=(side * width * 0.33, 0.0, height / 2 + 0.003)),
-              _color(rng)),
-        _Part(*box((width * 0.18, depth * 0.35, height * 0.9),
-                   at=(side * width * 0.38, front - depth * 0.12, 0.0)), body),
+        Part(*box((width, depth, height)), body),
+        Part(*cylinder(lens_r, lens_l + 0.004, at=(lens_x, front - lens_l / 2 + 0.002, lens_z),
+                       rot=rot_y), metal, "bands"),
+        Part(*cylinder(lens_r * 0.7, 0.004, at=(lens_x, front - lens_l - 0.001, lens_z),
+                       rot=rot_y), (20, 20, 30)),
+        Part(*box((top_w, depth * 0.7, height * 0.2),
+                  at=(-side * width * 0.2, 0.0, height * 0.58)), _color(rng)),
+        Part(*cylinder(0.006, 0.008, at=(side * width * 0.33, 0.0, height / 2 + 0.003)),
+             _color(rng)),
+        Part(*box((width * 0.18, depth * 0.35, height * 0.9),
+                  at=(side * width * 0.38, front - depth * 0.12, 0.0)), body),
     ], ()
 
 
@@ -243,7 +240,7 @@ def sample_category_model(class_id: int, rng: np.random.Generator,
                           name: str | None = None) -> CategoryModel:
     """A random instance of class ``class_id`` (1..6), NOCS-normalised (see module docstring)."""
     if int(class_id) not in _FAMILIES:
-        raise ValueError(f"class_id: expected one of {CATEGORY_IDS}, got {class_id!r}")
+        raise ValueError(f"class_id: expected one of {NOCS_CLASS_IDS}, got {class_id!r}")
     class_id = int(class_id)
     parts, handle = _FAMILIES[class_id](rng)
     v, f, colors, owner = assemble_parts(parts, max_edge=CATEGORY_MAX_EDGE)
@@ -273,10 +270,10 @@ def category_model(class_id: int, split: str, index: int, seed: int = 0) -> Cate
     Deterministic and cached; the two splits draw from different streams, so their shapes are
     disjoint (held-out instances, like REAL275).
     """
-    if split not in _SPLIT_CODE:
+    if split not in SPLIT_CODE:
         raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
     if int(index) < 0:
         raise ValueError(f"index: must be >= 0, got {index!r}")
     rng = np.random.default_rng(np.random.SeedSequence(
-        [int(seed), 0x6E6F6373, _SPLIT_CODE[split], int(class_id), int(index)]))
+        [int(seed), 0x6E6F6373, SPLIT_CODE[split], int(class_id), int(index)]))
     return sample_category_model(class_id, rng, model_name(class_id, split, index))

@@ -13,7 +13,6 @@ rotation other than the identity maps them onto themselves.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from functools import lru_cache
@@ -22,6 +21,8 @@ import numpy as np
 import trimesh
 from trimesh.remesh import subdivide_to_size
 from trimesh.transformations import rotation_matrix
+
+from ssconv_jax.common.jsonio import write_json
 
 #: Longest edge of a library mesh, metres.
 MAX_EDGE = 0.01
@@ -90,11 +91,17 @@ class ObjectModel:
 
 
 # ----------------------------------------------------------------------------------------------
-# Parts. Each returns (vertices, faces) in metres; colours are attached by ``_Part``.
+# Parts. Each returns (vertices, faces) in metres; colours are attached by ``Part``.
 
 
 @dataclass
-class _Part:
+class Part:
+    """One coloured piece of a procedural mesh (:func:`assemble_parts` joins them).
+
+    vertices (V, 3) float64 metres, faces (F, 3) int64, color RGB uint8 triple, pattern: "plain",
+    "bands" (stripes along z) or "checker".
+    """
+
     vertices: np.ndarray
     faces: np.ndarray
     color: tuple[int, int, int]
@@ -170,112 +177,112 @@ def _mug():  # ~13 cm with handle
     body = revolved([[0, 0], [0.040, 0], [0.042, 0.004], [0.044, 0.095], [0.040, 0.097],
                      [0.036, 0.090], [0, 0.088]])
     handle = torus(0.030, 0.007, at=(0.046, 0.0, 0.050), rot=_rot([1, 0, 0], 90))
-    return [_Part(*body, (40, 90, 170), "bands"), _Part(*handle, (200, 200, 60))]
+    return [Part(*body, (40, 90, 170), "bands"), Part(*handle, (200, 200, 60))]
 
 
 def _can():  # ~12 cm, symmetric
     body = revolved([[0, 0], [0.028, 0], [0.033, 0.006], [0.033, 0.116], [0.029, 0.122],
                      [0, 0.121]], sections=40)
-    return [_Part(*body, (190, 40, 40), "bands")]
+    return [Part(*body, (190, 40, 40), "bands")]
 
 
 def _drill():  # ~22 cm
     parts = [
-        _Part(*box((0.150, 0.055, 0.065), at=(0.0, 0.0, 0.11)), (30, 140, 60)),
-        _Part(*cylinder(0.018, 0.06, at=(0.104, 0.0, 0.115), rot=_rot([0, 1, 0], 90)),
-              (60, 60, 60)),
-        _Part(*cylinder(0.006, 0.03, at=(0.145, 0.0, 0.115), rot=_rot([0, 1, 0], 90)),
-              (170, 170, 170)),
-        _Part(*box((0.045, 0.045, 0.090), at=(-0.030, 0.0, 0.035),
-                   rot=_rot([0, 1, 0], -12)), (40, 40, 40)),
-        _Part(*box((0.085, 0.075, 0.030), at=(-0.040, 0.0, -0.020)), (200, 120, 30)),
-        _Part(*box((0.012, 0.015, 0.022), at=(0.002, 0.0, 0.068)), (210, 30, 30)),
+        Part(*box((0.150, 0.055, 0.065), at=(0.0, 0.0, 0.11)), (30, 140, 60)),
+        Part(*cylinder(0.018, 0.06, at=(0.104, 0.0, 0.115), rot=_rot([0, 1, 0], 90)),
+             (60, 60, 60)),
+        Part(*cylinder(0.006, 0.03, at=(0.145, 0.0, 0.115), rot=_rot([0, 1, 0], 90)),
+             (170, 170, 170)),
+        Part(*box((0.045, 0.045, 0.090), at=(-0.030, 0.0, 0.035),
+                  rot=_rot([0, 1, 0], -12)), (40, 40, 40)),
+        Part(*box((0.085, 0.075, 0.030), at=(-0.040, 0.0, -0.020)), (200, 120, 30)),
+        Part(*box((0.012, 0.015, 0.022), at=(0.002, 0.0, 0.068)), (210, 30, 30)),
     ]
     return parts
 
 
 def _camera():  # ~14 cm
     return [
-        _Part(*box((0.120, 0.060, 0.075)), (45, 45, 50)),
-        _Part(*cylinder(0.028, 0.050, at=(0.025, -0.052, -0.005), rot=_rot([1, 0, 0], 90)),
-              (120, 120, 130), "bands"),
-        _Part(*box((0.040, 0.035, 0.022), at=(-0.028, 0.005, 0.048)), (160, 30, 30)),
-        _Part(*cylinder(0.007, 0.010, at=(0.040, 0.012, 0.042)), (220, 220, 220)),
-        _Part(*box((0.025, 0.070, 0.050), at=(-0.070, -0.005, -0.005)), (60, 60, 70)),
+        Part(*box((0.120, 0.060, 0.075)), (45, 45, 50)),
+        Part(*cylinder(0.028, 0.050, at=(0.025, -0.052, -0.005), rot=_rot([1, 0, 0], 90)),
+             (120, 120, 130), "bands"),
+        Part(*box((0.040, 0.035, 0.022), at=(-0.028, 0.005, 0.048)), (160, 30, 30)),
+        Part(*cylinder(0.007, 0.010, at=(0.040, 0.012, 0.042)), (220, 220, 220)),
+        Part(*box((0.025, 0.070, 0.050), at=(-0.070, -0.005, -0.005)), (60, 60, 70)),
     ]
 
 
 def _vase():  # ~20 cm, symmetric
     prof = [[0, 0], [0.040, 0], [0.055, 0.03], [0.060, 0.07], [0.045, 0.12], [0.028, 0.16],
             [0.032, 0.195], [0.036, 0.200], [0.022, 0.196], [0, 0.190]]
-    return [_Part(*revolved(prof, sections=40), (220, 170, 90), "bands")]
+    return [Part(*revolved(prof, sections=40), (220, 170, 90), "bands")]
 
 
 def _iron():  # ~25 cm
     sole = [[-0.11, -0.050], [0.02, -0.055], [0.10, -0.025], [0.135, 0.0], [0.10, 0.025],
             [0.02, 0.055], [-0.11, 0.050]]
     return [
-        _Part(*prism(sole, 0.035), (150, 150, 160)),
-        _Part(*box((0.15, 0.025, 0.022), at=(-0.005, 0.0, 0.100)), (110, 50, 150)),
-        _Part(*box((0.022, 0.022, 0.060), at=(-0.065, 0.0, 0.062)), (110, 50, 150)),
-        _Part(*box((0.022, 0.022, 0.060), at=(0.055, 0.0, 0.062), rot=_rot([0, 1, 0], 20)),
-              (110, 50, 150)),
-        _Part(*cylinder(0.010, 0.012, at=(-0.03, 0.035, 0.040), rot=_rot([1, 0, 0], 90)),
-              (230, 230, 40)),
+        Part(*prism(sole, 0.035), (150, 150, 160)),
+        Part(*box((0.15, 0.025, 0.022), at=(-0.005, 0.0, 0.100)), (110, 50, 150)),
+        Part(*box((0.022, 0.022, 0.060), at=(-0.065, 0.0, 0.062)), (110, 50, 150)),
+        Part(*box((0.022, 0.022, 0.060), at=(0.055, 0.0, 0.062), rot=_rot([0, 1, 0], 20)),
+             (110, 50, 150)),
+        Part(*cylinder(0.010, 0.012, at=(-0.03, 0.035, 0.040), rot=_rot([1, 0, 0], 90)),
+             (230, 230, 40)),
     ]
 
 
 def _lamp():  # ~28 cm
     return [
-        _Part(*box((0.13, 0.10, 0.022), at=(0.0, 0.0, 0.011)), (30, 30, 30)),
-        _Part(*cylinder(0.009, 0.13, at=(-0.045, -0.030, 0.085)), (190, 190, 190)),
-        _Part(*cylinder(0.008, 0.12, at=(0.0, -0.030, 0.185), rot=_rot([0, 1, 0], 55)),
-              (190, 190, 190)),
-        _Part(*cone(0.045, 0.07, at=(0.055, -0.030, 0.20), rot=_rot([0, 1, 0], 150)),
-              (30, 120, 200)),
-        _Part(*cylinder(0.012, 0.01, at=(0.045, 0.030, 0.027)), (220, 40, 40)),
+        Part(*box((0.13, 0.10, 0.022), at=(0.0, 0.0, 0.011)), (30, 30, 30)),
+        Part(*cylinder(0.009, 0.13, at=(-0.045, -0.030, 0.085)), (190, 190, 190)),
+        Part(*cylinder(0.008, 0.12, at=(0.0, -0.030, 0.185), rot=_rot([0, 1, 0], 55)),
+             (190, 190, 190)),
+        Part(*cone(0.045, 0.07, at=(0.055, -0.030, 0.20), rot=_rot([0, 1, 0], 150)),
+             (30, 120, 200)),
+        Part(*cylinder(0.012, 0.01, at=(0.045, 0.030, 0.027)), (220, 40, 40)),
     ]
 
 
 def _duck():  # ~12 cm
     return [
-        _Part(*ellipsoid((0.055, 0.038, 0.032), at=(0.0, 0.0, 0.032)), (240, 200, 30)),
-        _Part(*ellipsoid((0.026, 0.024, 0.024), at=(0.042, 0.0, 0.075)), (240, 200, 30)),
-        _Part(*cone(0.010, 0.030, at=(0.064, 0.0, 0.072), rot=_rot([0, 1, 0], 90)),
-              (240, 110, 20)),
-        _Part(*cone(0.014, 0.030, at=(-0.050, 0.0, 0.045), rot=_rot([0, 1, 0], -60)),
-              (220, 180, 30)),
-        _Part(*ellipsoid((0.005, 0.005, 0.005), at=(0.058, 0.018, 0.085)), (20, 20, 20)),
+        Part(*ellipsoid((0.055, 0.038, 0.032), at=(0.0, 0.0, 0.032)), (240, 200, 30)),
+        Part(*ellipsoid((0.026, 0.024, 0.024), at=(0.042, 0.0, 0.075)), (240, 200, 30)),
+        Part(*cone(0.010, 0.030, at=(0.064, 0.0, 0.072), rot=_rot([0, 1, 0], 90)),
+             (240, 110, 20)),
+        Part(*cone(0.014, 0.030, at=(-0.050, 0.0, 0.045), rot=_rot([0, 1, 0], -60)),
+             (220, 180, 30)),
+        Part(*ellipsoid((0.005, 0.005, 0.005), at=(0.058, 0.018, 0.085)), (20, 20, 20)),
     ]
 
 
 def _vise():  # ~25 cm
     return [
-        _Part(*box((0.20, 0.09, 0.030), at=(0.0, 0.0, 0.015)), (40, 70, 130)),
-        _Part(*box((0.040, 0.10, 0.080), at=(-0.080, 0.0, 0.070)), (40, 70, 130)),
-        _Part(*box((0.035, 0.10, 0.060), at=(0.010, 0.0, 0.060)), (60, 100, 170)),
-        _Part(*cylinder(0.008, 0.13, at=(0.060, 0.0, 0.055), rot=_rot([0, 1, 0], 90)),
-              (170, 170, 170)),
-        _Part(*cylinder(0.005, 0.10, at=(0.125, 0.0, 0.055), rot=_rot([1, 0, 0], 90)),
-              (170, 170, 170)),
+        Part(*box((0.20, 0.09, 0.030), at=(0.0, 0.0, 0.015)), (40, 70, 130)),
+        Part(*box((0.040, 0.10, 0.080), at=(-0.080, 0.0, 0.070)), (40, 70, 130)),
+        Part(*box((0.035, 0.10, 0.060), at=(0.010, 0.0, 0.060)), (60, 100, 170)),
+        Part(*cylinder(0.008, 0.13, at=(0.060, 0.0, 0.055), rot=_rot([0, 1, 0], 90)),
+             (170, 170, 170)),
+        Part(*cylinder(0.005, 0.10, at=(0.125, 0.0, 0.055), rot=_rot([1, 0, 0], 90)),
+             (170, 170, 170)),
     ]
 
 
 def _bowl():  # ~17 cm, symmetric
     prof = [[0, 0], [0.040, 0], [0.042, 0.008], [0.070, 0.030], [0.085, 0.062],
             [0.080, 0.064], [0.064, 0.036], [0.036, 0.016], [0, 0.014]]
-    return [_Part(*revolved(prof, sections=48), (90, 170, 200), "bands")]
+    return [Part(*revolved(prof, sections=48), (90, 170, 200), "bands")]
 
 
 def _stapler():  # ~18 cm
     arm = [[0.0, 0.0], [0.17, 0.0], [0.17, 0.018], [0.0, 0.030]]
     return [
-        _Part(*box((0.175, 0.045, 0.015), at=(0.0, 0.0, 0.0075)), (50, 50, 50)),
-        _Part(*prism(arm, 0.038, at=(-0.085, 0.019, 0.020), rot=_rot([1, 0, 0], 90)),
-              (200, 40, 60)),
-        _Part(*cylinder(0.010, 0.050, at=(-0.080, 0.0, 0.022), rot=_rot([1, 0, 0], 90)),
-              (150, 150, 150)),
-        _Part(*box((0.030, 0.030, 0.010), at=(0.060, -0.030, 0.005)), (230, 230, 230)),
+        Part(*box((0.175, 0.045, 0.015), at=(0.0, 0.0, 0.0075)), (50, 50, 50)),
+        Part(*prism(arm, 0.038, at=(-0.085, 0.019, 0.020), rot=_rot([1, 0, 0], 90)),
+             (200, 40, 60)),
+        Part(*cylinder(0.010, 0.050, at=(-0.080, 0.0, 0.022), rot=_rot([1, 0, 0], 90)),
+             (150, 150, 150)),
+        Part(*box((0.030, 0.030, 0.010), at=(0.060, -0.030, 0.005)), (230, 230, 230)),
     ]
 
 
@@ -283,13 +290,13 @@ def _watering_can():  # ~26 cm
     body = revolved([[0, 0], [0.060, 0], [0.062, 0.005], [0.062, 0.12], [0.045, 0.135],
                      [0, 0.135]])
     return [
-        _Part(*body, (60, 160, 80), "bands"),
-        _Part(*cylinder(0.010, 0.15, at=(0.105, 0.0, 0.095), rot=_rot([0, 1, 0], 55)),
-              (60, 160, 80)),
-        _Part(*cone(0.020, 0.025, at=(0.165, 0.0, 0.140), rot=_rot([0, 1, 0], 55)),
-              (230, 230, 230)),
-        _Part(*torus(0.040, 0.008, at=(-0.045, 0.0, 0.125), rot=_rot([1, 0, 0], 90)),
-              (40, 100, 50)),
+        Part(*body, (60, 160, 80), "bands"),
+        Part(*cylinder(0.010, 0.15, at=(0.105, 0.0, 0.095), rot=_rot([0, 1, 0], 55)),
+             (60, 160, 80)),
+        Part(*cone(0.020, 0.025, at=(0.165, 0.0, 0.140), rot=_rot([0, 1, 0], 55)),
+             (230, 230, 230)),
+        Part(*torus(0.040, 0.008, at=(-0.045, 0.0, 0.125), rot=_rot([1, 0, 0], 90)),
+             (40, 100, 50)),
     ]
 
 
@@ -314,7 +321,7 @@ SYNTH_NAMES: dict[int, str] = {k: v[0] for k, v in _BUILDERS.items()}
 SYNTH_OBJECT_IDS: tuple[int, ...] = tuple(sorted(_BUILDERS))
 
 
-def _part_colors(v: np.ndarray, part: _Part) -> np.ndarray:
+def _part_colors(v: np.ndarray, part: Part) -> np.ndarray:
     base = np.asarray(part.color, dtype=np.float64)
     if part.pattern == "bands":
         # stripes along z: invariant under rotations about z, so symmetric objects stay symmetric
@@ -333,7 +340,7 @@ def _diameter(vertices: np.ndarray) -> float:
     return float(np.sqrt(d2.max()))
 
 
-def assemble_parts(parts: list[_Part], max_edge: float = MAX_EDGE):
+def assemble_parts(parts: list[Part], max_edge: float = MAX_EDGE):
     """Subdivide the parts (no edge longer than ``max_edge``, metres), colour their vertices by
     pattern and concatenate them.
 
@@ -391,5 +398,4 @@ def write_models(models_dir: str | os.PathLike, models: dict[int, ObjectModel]) 
         with open(os.path.join(models_dir, f"obj_{obj_id:06d}.ply"), "wb") as fh:
             fh.write(data)
         info[str(obj_id)] = model.models_info()
-    with open(os.path.join(models_dir, "models_info.json"), "w") as fh:
-        json.dump(info, fh, indent=2)
+    write_json(os.path.join(models_dir, "models_info.json"), info, indent=2)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import multiprocessing
 import os
 import time
@@ -40,8 +39,10 @@ from functools import lru_cache
 import numpy as np
 from tqdm import tqdm
 
+from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.readers.nocs import (
     MASK_BACKGROUND,
+    NOCS_CLASS_IDS,
     NOCS_CLASSES,
     NOCS_IMAGE_SIZE,
     NOCS_MUG,
@@ -49,12 +50,12 @@ from ssconv_jax.data.readers.nocs import (
     encode_coord,
 )
 from ssconv_jax.data.synth import render as rd
-from ssconv_jax.data.synth.bop_scenes import SPLITS, _lerp_weights, _primitive, _save_png, _write_json
-from ssconv_jax.data.synth.category_meshes import CATEGORY_IDS, CategoryModel, category_model
+from ssconv_jax.data.synth.category_meshes import CategoryModel, category_model
 from ssconv_jax.data.synth.poses import look_at_rotation, rotation_z
 from ssconv_jax.data.synth.raycast import resolve_backend
+from ssconv_jax.data.synth.scene_parts import lerp_weights, random_primitive, save_png
+from ssconv_jax.data.synth.seeding import SPLIT_CODE, SPLITS
 
-_SPLIT_CODE = {"train": 0, "test": 1}
 # stream tags right after the seed: SeedSequence ignores trailing zero words, so [s, 0, i] and
 # [s, 0, i, 0] would be the same stream without them
 _SCENE_STREAM, _FRAME_STREAM = 0x5CE4E, 0xF4A3E
@@ -112,7 +113,7 @@ class NocsSynthConfig:
     def check(self) -> None:
         """Raise ValueError naming the first bad field."""
         lo, hi = self.n_objects
-        if not 1 <= lo <= hi <= len(CATEGORY_IDS):
+        if not 1 <= lo <= hi <= len(NOCS_CLASS_IDS):
             raise ValueError(f"config.n_objects: expected 1 <= min <= max <= 6, got {self.n_objects}")
         for name in ("max_distractors", "train_models", "test_models"):
             v = getattr(self, name)
@@ -242,19 +243,19 @@ def _place(rng, radii, config: NocsSynthConfig) -> np.ndarray:
 
 def make_scene(seed: int, split: str, index: int, config: NocsSynthConfig) -> NocsScene:
     """The deterministic scene ``index`` of ``split`` for ``seed``."""
-    if split not in _SPLIT_CODE:
+    if split not in SPLIT_CODE:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), _SCENE_STREAM,
-                                                        _SPLIT_CODE[split], int(index)]))
+                                                        SPLIT_CODE[split], int(index)]))
     n_models = config.train_models if split == "train" else config.test_models
     n = int(rng.integers(config.n_objects[0], config.n_objects[1] + 1))
-    classes = rng.permutation(np.asarray(CATEGORY_IDS))[:n]
+    classes = rng.permutation(np.asarray(NOCS_CLASS_IDS))[:n]
     items = []
     for c in classes:
         model = category_model(int(c), split, int(rng.integers(n_models)), int(seed))
         items.append((int(c), model.name, _geometry(model), model))
     for k in range(int(rng.integers(0, config.max_distractors + 1))):
-        items.append((0, f"distractor_{k}", _primitive(rng), None))
+        items.append((0, f"distractor_{k}", random_primitive(rng), None))
     yaws = rng.uniform(0.0, 2.0 * np.pi, size=len(items))
     radii = [float(np.linalg.norm(g.vertices[:, [0, 2]], axis=1).max()) for _, _, g, _ in items]
     pos = _place(rng, radii, config)
@@ -309,9 +310,9 @@ def _table_texture(scene: NocsScene, R: np.ndarray, c: np.ndarray, camera: rd.Ca
     t = scene.table
     coarse = ((t[i, j] * (1 - fx) + t[i + 1, j] * fx) * (1 - fz)
               + (t[i, j + 1] * (1 - fx) + t[i + 1, j + 1] * fx) * fz).astype(np.float32)
-    cols = coarse.transpose(0, 2, 1).reshape(h * 3, w) @ _lerp_weights(W, w).T  # (h * 3, W)
+    cols = coarse.transpose(0, 2, 1).reshape(h * 3, w) @ lerp_weights(W, w).T  # (h * 3, W)
     cols = cols.reshape(h, 3, W).transpose(0, 2, 1).reshape(h, W * 3)
-    return (_lerp_weights(H, h) @ cols).reshape(H, W, 3)
+    return (lerp_weights(H, h) @ cols).reshape(H, W, 3)
 
 
 @dataclass
@@ -389,7 +390,7 @@ def render_nocs_frame(scene: NocsScene, frame: int, camera: rd.Camera, rng: np.r
 def frame_rng(seed: int, split: str, scene: int, frame: int) -> np.random.Generator:
     """The sensor-noise generator of one frame."""
     return np.random.default_rng(np.random.SeedSequence([int(seed), _FRAME_STREAM,
-                                                         _SPLIT_CODE[split], int(scene),
+                                                         SPLIT_CODE[split], int(scene),
                                                          int(frame)]))
 
 
@@ -412,13 +413,12 @@ def write_nocs_frame(sdir: str, frame: int, data: NocsFrameData,
                         ("coord", data.coord)):
         path = f"{prefix}_{suffix}.png"
         if pool is None:
-            _save_png(path, arr)
+            save_png(path, arr)
         else:
-            futures.append(pool.submit(_save_png, path, arr))
+            futures.append(pool.submit(save_png, path, arr))
     with open(prefix + "_meta.txt", "w") as fh:
         fh.writelines(f"{i} {c} {name}\n" for i, c, name in data.meta)
-    with open(prefix + "_gt.json", "w") as fh:
-        json.dump(data.gt, fh)
+    write_json(prefix + "_gt.json", data.gt, indent=None)
     return futures
 
 
@@ -431,7 +431,7 @@ def _scene_job(args) -> dict:
     out_dir, split, index, frames, camera, seed, config, backend = args
     scene = _cached_scene(seed, split, index, config)
     sdir = scene_dir(out_dir, split, index)
-    counts = np.zeros(len(CATEGORY_IDS) + 1, dtype=np.int64)
+    counts = np.zeros(len(NOCS_CLASS_IDS) + 1, dtype=np.int64)
     pending = []
     with ThreadPoolExecutor(max_workers=2) as pool:  # PNG encoding overlaps rendering
         for f in frames:
@@ -447,22 +447,11 @@ def _scene_job(args) -> dict:
     return {"split": split, "frames": len(frames), "instances": counts.tolist()}
 
 
-def _json_safe(obj):
-    """Non-finite floats as strings ("inf"), so that the file is strict JSON."""
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return str(obj)
-    return obj
-
-
 _BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @contextlib.contextmanager
-def _single_threaded_blas():
+def single_threaded_blas():
     """Spawn workers with one BLAS thread each (unless the user set these variables): the
     renderer's small matrix products gain nothing from threads, and OpenBLAS's spinning threads
     took about 40 % more CPU time per frame on 2 cores (measured: 137 vs 82 ms)."""
@@ -540,7 +529,7 @@ def generate_nocs_dataset(
         mdir = os.path.join(out_dir, "obj_models", f"real_{split}")
         os.makedirs(mdir, exist_ok=True)
         models[split] = []
-        for c in CATEGORY_IDS:
+        for c in NOCS_CLASS_IDS:
             for k in range(n_models):
                 m = category_model(c, split, k, int(seed))
                 with open(os.path.join(mdir, m.name + ".obj"), "w") as fh:
@@ -556,7 +545,7 @@ def generate_nocs_dataset(
                 frames = list(range(start, min(start + chunk, frames_per_scene)))
                 jobs.append((out_dir, split, index, frames, camera, int(seed), config, backend))
     total = sum(len(j[3]) for j in jobs)
-    instances = np.zeros(len(CATEGORY_IDS) + 1, dtype=np.int64)
+    instances = np.zeros(len(NOCS_CLASS_IDS) + 1, dtype=np.int64)
     t0 = time.perf_counter()
     bar = tqdm(total=total, desc="synth-nocs", unit="frame", disable=not progress)
 
@@ -570,8 +559,8 @@ def generate_nocs_dataset(
     else:
         # spawn, not fork: forking a process that runs jax (multithreaded) can deadlock
         ctx = multiprocessing.get_context("spawn")
-        with _single_threaded_blas(), ProcessPoolExecutor(max_workers=workers,
-                                                          mp_context=ctx) as pool:
+        with single_threaded_blas(), ProcessPoolExecutor(max_workers=workers,
+                                                         mp_context=ctx) as pool:
             for res in pool.map(_scene_job, jobs):
                 collect(res)
     bar.close()
@@ -587,9 +576,9 @@ def generate_nocs_dataset(
         "seconds": seconds,
         "frames_per_second": total / seconds if seconds > 0 else float("inf"),
     }
-    _write_json(os.path.join(out_dir, "synth_info.json"), {
+    write_json(os.path.join(out_dir, "synth_info.json"), {
         "generator": "ssconv_jax.data.synth.nocs_scenes.generate_nocs_dataset",
-        "seed": int(seed), "config": _json_safe(dataclasses.asdict(config)),
+        "seed": int(seed), "config": dataclasses.asdict(config),
         "image_size": [camera.width, camera.height], "intrinsics": camera.K.tolist(),
-        "frames_per_scene": frames_per_scene, "workers": workers, **summary})
+        "frames_per_scene": frames_per_scene, "workers": workers, **summary}, indent=1)
     return summary

@@ -17,7 +17,7 @@ from conftest import (
 )
 
 from ssconv_jax.data.io.errors import DatasetFormatError
-from ssconv_jax.data.readers.bop import BopDataset
+from ssconv_jax.data.readers.bop import BopDataset, has_symmetry
 from ssconv_jax.data.sample import EmptySampleError
 
 SCENE = "test/000048"
@@ -172,3 +172,10 @@ def test_bad_arguments(bop_fixture):
         BopDataset(bop_fixture, "test", mask="amodal")
     with pytest.raises(ValueError, match="on_empty"):
         BopDataset(bop_fixture, "test", on_empty="ignore")
+
+
+def test_has_symmetry_reads_models_info_entries():
+    assert not has_symmetry({"diameter": 1.0})
+    assert not has_symmetry({"diameter": 1.0, "symmetries_discrete": [], "symmetries_continuous": []})
+    assert has_symmetry({"symmetries_discrete": [list(np.eye(4).ravel())]})
+    assert has_symmetry({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]})

@@ -12,11 +12,13 @@ from PIL import Image
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.readers.nocs import (
     CAMERA_INTRINSICS,
+    NOCS_CLASS_IDS,
     NOCS_CLASSES,
     NocsDataset,
     decode_coord,
     encode_coord,
     instance_points,
+    is_nocs_symmetric,
     load_published_gts,
     read_frame,
     umeyama_similarity,
@@ -329,3 +331,17 @@ def test_errors(nocs_root, tmp_path):
         read_frame(dst)
     np.testing.assert_allclose(read_frame(dst, source="camera").K, CAMERA_INTRINSICS)
     np.testing.assert_allclose(read_frame(dst, intrinsics=K).K, K)
+
+
+def test_class_table_and_symmetry_rule():
+    assert NOCS_CLASS_IDS == tuple(range(1, len(NOCS_CLASSES)))  # every class but background
+    symmetric = {NOCS_CLASSES[c] for c in NOCS_CLASS_IDS if is_nocs_symmetric(c)}
+    assert symmetric == {"bottle", "bowl", "can"}
+    mug = NOCS_CLASSES.index("mug")
+    assert not is_nocs_symmetric(mug) and not is_nocs_symmetric(mug, handle_visible=True)
+    assert is_nocs_symmetric(mug, handle_visible=False)  # a mug without visible handle
+    # the handle flag concerns the mug only
+    for c in NOCS_CLASS_IDS:
+        if c != mug:
+            assert is_nocs_symmetric(c, handle_visible=False) == is_nocs_symmetric(c)
+    assert is_nocs_symmetric(np.int64(1))  # numpy ids from arrays

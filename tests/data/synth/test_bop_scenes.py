@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import SYNTH_OBJECTS, SYNTH_SEED, SYNTH_SIZE
+from conftest import SYNTH_OBJECTS, SYNTH_SEED, SYNTH_SIZE, file_tree
 
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.data.readers.bop import BopDataset
@@ -93,22 +93,13 @@ def test_train_and_test_disjoint(synth_root):
                 assert np.abs(R - R2).max() > 1e-3 or np.abs(t - t2).max() > 1e-3
 
 
-def _tree(root):
-    out = {}
-    for d, _, files in os.walk(root):
-        for f in files:
-            p = os.path.join(d, f)
-            out[os.path.relpath(p, root)] = open(p, "rb").read()
-    return out
-
-
 def test_deterministic_per_seed(tmp_path):
     kw = dict(n_train=1, n_test=1, objects=[8], image_size=(96, 72), progress=False,
               backend="numpy")
     generate_bop_dataset(tmp_path / "a", seed=1, **kw)
     generate_bop_dataset(tmp_path / "b", seed=1, **kw)
     generate_bop_dataset(tmp_path / "c", seed=2, **kw)
-    a, b, c = _tree(tmp_path / "a"), _tree(tmp_path / "b"), _tree(tmp_path / "c")
+    a, b, c = file_tree(tmp_path / "a"), file_tree(tmp_path / "b"), file_tree(tmp_path / "c")
     assert a == b
     assert a.keys() == c.keys()
     assert a["test/000008/depth/000000.png"] != c["test/000008/depth/000000.png"]
@@ -140,7 +131,7 @@ def test_workers_do_not_change_results(tmp_path):
               backend="numpy", seed=3)
     generate_bop_dataset(tmp_path / "a", workers=1, **kw)
     generate_bop_dataset(tmp_path / "b", workers=2, **kw)
-    assert _tree(tmp_path / "a") == _tree(tmp_path / "b")
+    assert file_tree(tmp_path / "a") == file_tree(tmp_path / "b")
 
 
 def test_top_level_cli_registers_synth():

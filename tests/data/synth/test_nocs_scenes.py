@@ -7,25 +7,25 @@ import os
 
 import numpy as np
 import pytest
+from conftest import file_tree
 from PIL import Image
-from test_bop_scenes import _tree  # relative path -> bytes of every file under a root
 
+from ssconv_jax.cli.errors import UsageError
 from ssconv_jax.cli.synth import add_synth_parser
-from ssconv_jax.data.readers.nocs import NOCS_CLASSES, NocsDataset, instance_points
+from ssconv_jax.data.readers.nocs import NOCS_CLASS_IDS, NOCS_CLASSES, NocsDataset, instance_points
 from ssconv_jax.data.synth import render as rd
-from ssconv_jax.data.synth.category_meshes import CATEGORY_IDS, category_model, sample_category_model
+from ssconv_jax.data.synth.category_meshes import category_model, sample_category_model
 from ssconv_jax.data.synth.nocs_scenes import (
     CameraPath,
     NocsScene,
     NocsSynthConfig,
     SceneObject,
-    _geometry,
-    _single_threaded_blas,
     frame_rng,
     generate_nocs_dataset,
     make_scene,
     nocs_camera,
     render_nocs_frame,
+    single_threaded_blas,
 )
 
 SIZE = (160, 120)
@@ -207,7 +207,7 @@ def test_shape_families():
     # metric size ranges of the brief (the mug: body height; camera: body width)
     ranges = {1: (1, 0.15, 0.30), 2: (0, 0.12, 0.20), 3: (0, 0.08, 0.14), 4: (1, 0.10, 0.16),
               5: (0, 0.25, 0.40), 6: (2, 0.07, 0.10)}
-    for c in CATEGORY_IDS:
+    for c in NOCS_CLASS_IDS:
         a, b = category_model(c, "train", 0), category_model(c, "train", 1)
         t = category_model(c, "test", 0)
         assert a.class_id == c and a.class_name == NOCS_CLASSES[c]
@@ -244,7 +244,7 @@ def test_shape_families():
 
 def _single_mug_scene(yaw_deg: float) -> tuple:
     mug = category_model(6, "test", 1)
-    geom = _geometry(mug)
+    geom = rd.Geometry(mug.metric_vertices, mug.faces, mug.face_colors)
     a = np.deg2rad(yaw_deg)
     R_w = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     obj = SceneObject(1, 6, mug.name, geom, R_w, np.array([0.0, -geom.vertices[:, 1].min(), 0.0]),
@@ -326,7 +326,7 @@ def test_deterministic(tmp_path):
     generate_nocs_dataset(tmp_path / "a", seed=3, **kw)
     generate_nocs_dataset(tmp_path / "b", seed=3, **kw)
     generate_nocs_dataset(tmp_path / "c", seed=4, **kw)
-    a, b, c = _tree(tmp_path / "a"), _tree(tmp_path / "b"), _tree(tmp_path / "c")
+    a, b, c = file_tree(tmp_path / "a"), file_tree(tmp_path / "b"), file_tree(tmp_path / "c")
     info_a, info_b = json.loads(a.pop("synth_info.json")), json.loads(b.pop("synth_info.json"))
     assert a == b
     assert info_a["config"] == info_b["config"] and info_a["models"] == info_b["models"]
@@ -342,7 +342,7 @@ def test_workers_do_not_change_results(tmp_path):
               progress=False, seed=1)
     generate_nocs_dataset(tmp_path / "a", workers=1, **kw)
     generate_nocs_dataset(tmp_path / "b", workers=2, **kw)
-    a, b = _tree(tmp_path / "a"), _tree(tmp_path / "b")
+    a, b = file_tree(tmp_path / "a"), file_tree(tmp_path / "b")
     a.pop("synth_info.json"), b.pop("synth_info.json")
     assert a == b
 
@@ -350,7 +350,7 @@ def test_workers_do_not_change_results(tmp_path):
 def test_single_threaded_blas_env_is_restored(monkeypatch):
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
-    with _single_threaded_blas():
+    with single_threaded_blas():
         assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
         assert os.environ["OMP_NUM_THREADS"] == "3"  # the user's choice is kept
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
@@ -387,8 +387,8 @@ def test_cli_nocs(tmp_path, capsys):
     assert len(NocsDataset(tmp_path / "ds", "real/train")) == 2
     assert not os.path.exists(tmp_path / "ds" / "real" / "test" / "scene_1")
     args = parser.parse_args(["synth", str(tmp_path / "e"), "--layout", "nocs", "--n-train", "3"])
-    with pytest.raises(SystemExit, match="--n-train"):
+    with pytest.raises(UsageError, match="--n-train"):
         args.func(args)
     args = parser.parse_args(["synth", str(tmp_path / "e"), "--frames", "3"])  # bop is the default
-    with pytest.raises(SystemExit, match="--frames"):
+    with pytest.raises(UsageError, match="--frames"):
         args.func(args)

@@ -1,0 +1,188 @@
+"""The run drivers every task shares: :func:`fit` (train a run folder, resumable), :func:`demo`
+(synthetic data -> fit -> evaluate -> summary), :func:`eval_folder` (one results folder per
+dataset and split) and :class:`Report` (what a command prints, and its summary).
+
+A task plugs in through :class:`TaskHooks`: how to read its training samples, resolve the model
+config from them, build its batches and its training task. Everything else (resume checks,
+object ids, the validation split, the trainer call and its metadata, the summary) is here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ssconv_jax.common.jsonio import write_json
+from ssconv_jax.pipelines.run_config import apply_overrides, config_differences
+from ssconv_jax.pipelines.scaffold import check_overflow, objects_of, split_train_val
+from ssconv_jax.training.loop import train as run_training
+from ssconv_jax.training.run_files import CONFIG_FILE, load_run_config
+
+__all__ = ["DemoConfig", "Report", "TaskHooks", "demo", "eval_folder", "fit", "time_lines"]
+
+EVAL_DIR = "eval"
+SOURCE_FILE = "source.json"
+DEMO_SUMMARY = "demo_summary.json"
+
+
+@dataclass(frozen=True)
+class Report:
+    """What a command prints (``text``: tables and timing lines) and a JSON-ready ``summary``;
+    ``result`` is the task's own result object (e.g. an EvalResult) for library use."""
+
+    text: str
+    summary: dict
+    result: Any = None
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """A demo preset: the run config (``run``; its ``dataset`` is set to the generated data)
+    and the synthetic data to generate (``data``: an object with ``present(root) -> bool``,
+    ``generate(root, progress) -> str`` (a line to print), ``test_root(root) -> Path`` and
+    ``describe() -> dict``; see :mod:`ssconv_jax.pipelines.presets`)."""
+
+    name: str
+    run: Any
+    data: Any
+
+
+@dataclass(frozen=True)
+class TaskHooks:
+    """The task-specific steps of :func:`fit`.
+
+    name: the task ("instance", ...), stored as ``meta["task"]`` of the run folder.
+    config_class: its run config class (``from_dict`` of the saved config).
+    load_samples(config, progress) -> samples of the train split (each with ``obj_id``).
+    build_model(config, model, train_samples) -> the model config with everything the data
+        decides filled in (capacities, size priors); ``model`` already has the ``object_ids``.
+    batches(config, model, train_samples) -> a StepBatches.
+    task(config, val_samples) -> the TrainTask (``config`` is resolved: model, objects, train).
+    """
+
+    name: str
+    config_class: type
+    load_samples: Callable
+    build_model: Callable
+    batches: Callable
+    task: Callable
+
+
+def fit(hooks: TaskHooks, config, out_dir, *, resume: bool = True, progress: bool = True,
+        stop_after: int | None = None, samples=None) -> dict:
+    """Train ``config`` into the run folder ``out_dir``; returns {"state", "summary"}.
+
+    A folder that already holds a run of this task is resumed: the given config must equal the
+    one the run was started with (otherwise ValueError listing each differing key), except for
+    a larger ``train.steps``, which extends the run. The run keeps the config it resolved
+    (measured capacities, object ids, decay steps), so it rebuilds the identical network.
+    ``config.json`` stores ``meta = {"task", "run": resolved config, "given": config as given}``.
+    ``samples`` (optional) are trained on instead of reading ``config.dataset``.
+    """
+    out_dir = Path(out_dir)
+    given = config
+    if resume and (out_dir / CONFIG_FILE).exists():
+        _, meta = load_run_config(out_dir)
+        if meta.get("task") != hooks.name:
+            raise ValueError(f"out_dir: {out_dir} holds a {meta.get('task')!r} run, not {hooks.name!r}")
+        saved = hooks.config_class.from_dict(meta["run"])
+        if "given" in meta:
+            diffs = config_differences(meta["given"], given.to_dict())
+            if diffs:
+                raise ValueError(f"out_dir: {out_dir} holds a run started with other settings "
+                                 f"(only a larger train.steps may change): {'; '.join(diffs)}")
+            saved = dataclasses.replace(saved, train=dataclasses.replace(
+                saved.train, steps=given.train.steps))
+        config = saved
+    if samples is None:
+        samples = hooks.load_samples(config, progress)
+    objects, samples = objects_of(samples, config.objects)
+    train_s, val_s = split_train_val(samples, getattr(config, "val_fraction", 0.0), config.train.seed)
+    model = hooks.build_model(config, dataclasses.replace(config.model, object_ids=objects), train_s)
+    batches = hooks.batches(config, model, train_s)
+    tcfg = dataclasses.replace(config.train, out_dir=os.fspath(out_dir), progress=progress,
+                               decay_steps=config.train.decay_steps or batches.steps_per_epoch)
+    config = dataclasses.replace(config, objects=objects, model=model, train=tcfg)
+    task = hooks.task(config, val_s)
+    t0 = time.time()
+    state, summary = run_training(task, tcfg, batches, resume=resume,
+                                  meta={"task": hooks.name, "run": config.to_dict(),
+                                        "given": given.to_dict()},
+                                  stop_after=stop_after, callback=check_overflow)
+    summary["train_seconds"] = time.time() - t0
+    summary["config"] = config.to_dict()
+    summary["n_train"], summary["n_val"] = len(train_s), len(val_s)
+    return {"state": state, "summary": summary}
+
+
+def eval_folder(run_dir, dataset, split: str) -> Path:
+    """``<run>/eval/<dataset folder name>-<split>/`` (``/`` of a split as ``_``), created, with
+    ``source.json`` naming the dataset and split; a folder of the same name that holds another
+    dataset's results gets a suffix of the dataset path's hash instead (never overwritten)."""
+    source = {"dataset": None if dataset is None else os.path.abspath(os.fspath(dataset)),
+              "split": split}
+    base = (Path(source["dataset"]).name if dataset is not None else "samples") or "dataset"
+    name = f"{base}-{split.replace('/', '_').replace(os.sep, '_')}"
+    folder = Path(run_dir) / EVAL_DIR / name
+    marker = folder / SOURCE_FILE
+    if marker.exists():
+        if json.loads(marker.read_text()) != source:
+            digest = hashlib.sha1(str(source).encode()).hexdigest()[:8]
+            folder = folder.with_name(f"{name}-{digest}")
+            marker = folder / SOURCE_FILE
+    write_json(marker, source)
+    return folder
+
+
+def time_lines(seconds: dict, run_dir) -> str:
+    """The demo's timing line and run folder line."""
+    return (f"time: data {seconds['data']:.0f} s, training {seconds['train']:.0f} s, evaluation "
+            f"{seconds['eval']:.0f} s, total {seconds['total'] / 60:.1f} min\n"
+            f"run folder: {run_dir} (checkpoints, training.png, log.jsonl, {EVAL_DIR}/)")
+
+
+@dataclass
+class _Timer:
+    start: float = field(default_factory=time.time)
+
+    def lap(self) -> float:
+        now = time.time()
+        dt, self.start = now - self.start, now
+        return dt
+
+
+def demo(config: DemoConfig, out_dir, *, train: Callable, evaluate: Callable, progress: bool = True,
+         overrides=None, resume: bool = True) -> Report:
+    """Generate ``config.data`` under ``out_dir/data`` unless it is there, train ``config.run``
+    (with ``overrides``) into ``out_dir/run``, evaluate it and write ``demo_summary.json``.
+
+    ``train`` is the task's train function; ``evaluate(run_dir, test_root, progress) ->
+    Report`` scores the held-out data. Returns a Report of the evaluation text plus the timing
+    lines, and the summary (preset, data, evaluation, seconds, run_dir, training summary).
+    """
+    out_dir = Path(out_dir)
+    data_dir = out_dir / "data"
+    t0 = time.time()
+    timer = _Timer()
+    if not config.data.present(data_dir):
+        print(f"generating the synthetic dataset in {data_dir} ...")
+        print(config.data.generate(data_dir, progress))
+    t_data = timer.lap()
+    run = apply_overrides(dataclasses.replace(config.run, dataset=os.fspath(data_dir)), overrides)
+    run_dir = out_dir / "run"
+    trained = train(run, run_dir, resume=resume, progress=progress)
+    t_train = timer.lap()
+    ev = evaluate(run_dir, config.data.test_root(data_dir), progress)
+    seconds = {"data": t_data, "train": t_train, "eval": timer.lap(), "total": time.time() - t0}
+    summary = {"preset": config.name, "data": config.data.describe(), **ev.summary,
+               "seconds": seconds, "run_dir": os.fspath(run_dir),
+               "train": {k: v for k, v in trained["summary"].items() if k != "config"}}
+    write_json(out_dir / DEMO_SUMMARY, summary)
+    return Report(f"{ev.text}\n{time_lines(seconds, run_dir)}", summary, ev.result)

@@ -1,0 +1,112 @@
+"""The plain files of a run folder: ``config.json``, ``log.jsonl`` and ``training.png``.
+
+All JSON goes through the package's one JSON policy (:mod:`ssconv_jax.common.jsonio`: strict JSON,
+non-finite floats written as null, atomic rewrites)::
+
+    config.json   {"train": TrainConfig.to_dict(), "meta": user meta}   (load_run_config)
+    log.jsonl     one JSON object a line: {"step", "loss", "lr", "grad_norm", "samples_per_s",
+                  "time", ...task metrics} and {"step", "eval": {...}}
+    training.png  plot_log(log.jsonl)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from ssconv_jax.common.jsonio import dumps, write_json
+from ssconv_jax.training.config import TrainConfig
+
+__all__ = ["CONFIG_FILE", "LOG_FILE", "PLOT_FILE", "load_run_config", "log_line", "plot_log", "read_log",
+           "save_run_config", "truncate_log"]
+
+CONFIG_FILE = "config.json"
+LOG_FILE = "log.jsonl"
+PLOT_FILE = "training.png"
+
+
+def save_run_config(out_dir: str | os.PathLike, config: TrainConfig, meta: Mapping[str, Any] | None) -> Path:
+    """Write ``out_dir/config.json`` = {"train": config, "meta": meta} atomically; returns its path."""
+    return write_json(Path(out_dir) / CONFIG_FILE, {"train": config.to_dict(), "meta": dict(meta or {})})
+
+
+def load_run_config(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, Any]]:
+    """(TrainConfig, meta dict) from a run folder's ``config.json``."""
+    data = json.loads((Path(out_dir) / CONFIG_FILE).read_text())
+    return TrainConfig.from_dict(data["train"]), dict(data.get("meta") or {})
+
+
+def log_line(row: Mapping[str, Any]) -> str:
+    """One ``log.jsonl`` line (with its newline) for ``row``."""
+    return dumps(row, indent=None) + "\n"
+
+
+def read_log(log_path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Parsed lines of a ``log.jsonl`` (unparsable lines, e.g. a torn last line, are skipped)."""
+    rows = []
+    with open(log_path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+def truncate_log(log_path: str | os.PathLike, last_step: int) -> float:
+    """Drop the lines of ``log_path`` after step ``last_step`` (they belong to a future lost when
+    a run died after its last checkpoint) and return the ``time`` of the last line kept (0 if none)."""
+    log_path = Path(log_path)
+    if not log_path.exists():
+        return 0.0
+    rows = [r for r in read_log(log_path) if isinstance(r.get("step"), int) and r["step"] <= last_step]
+    tmp = log_path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(log_line(r) for r in rows))
+    os.replace(tmp, log_path)
+    times = [r["time"] for r in rows if isinstance(r.get("time"), (int, float))]
+    return float(times[-1]) if times else 0.0
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def plot_log(log_path: str | os.PathLike, png_path: str | os.PathLike) -> Path:
+    """Plot loss (log scale) vs step and, when present, the eval metrics vs step below it.
+
+    Uses matplotlib's Agg canvas directly, so it never changes the global pyplot backend. Values
+    written as null (undefined) are left out.
+    """
+    rows = read_log(log_path)
+    train_rows = [r for r in rows if _is_number(r.get("loss"))]
+    eval_rows = [r for r in rows if isinstance(r.get("eval"), dict)]
+    names = sorted({k for r in eval_rows for k, v in r["eval"].items() if _is_number(v)})
+    fig = Figure(figsize=(7, 6 if names else 3.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_loss = fig.add_subplot(2 if names else 1, 1, 1)
+    steps = [r["step"] for r in train_rows]
+    losses = [r["loss"] for r in train_rows]
+    ax_loss.plot(steps, losses, lw=1.2)
+    if losses and min(losses) > 0:  # log scale needs positive losses
+        ax_loss.set_yscale("log")
+    ax_loss.set_xlabel("step")
+    ax_loss.set_ylabel("train loss")
+    ax_loss.grid(alpha=0.3)
+    if names:
+        ax_eval = fig.add_subplot(2, 1, 2, sharex=ax_loss)
+        for name in names:
+            pts = [(r["step"], r["eval"][name]) for r in eval_rows if _is_number(r["eval"].get(name))]
+            ax_eval.plot(*zip(*pts, strict=True), marker="o", ms=3, label=name)
+        ax_eval.set_xlabel("step")
+        ax_eval.set_ylabel("eval")
+        ax_eval.grid(alpha=0.3)
+        ax_eval.legend()
+    fig.savefig(png_path, dpi=100)
+    return Path(png_path)

@@ -1,0 +1,36 @@
+"""``ssconv-jax config``: the printed YAML is a full run config that ``--config`` loads back."""
+
+import pytest
+import yaml
+
+from ssconv_jax.cli import main
+from ssconv_jax.pipelines.registry import TASKS, get_task
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_default_config_round_trips(task, tmp_path, capsys):
+    spec = get_task(task)
+    assert main(["config", "--task", task]) == 0
+    text = capsys.readouterr().out
+    path = tmp_path / "run.yaml"
+    path.write_text(text)
+    assert yaml.safe_load(text).keys() == spec.run_config().to_dict().keys()  # every key printed
+    assert spec.run_config.load(path).to_dict() == spec.run_config().to_dict()
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_preset_config_round_trips(task, tmp_path, capsys):
+    spec = get_task(task)
+    for name, preset in spec.presets.items():
+        assert main(["config", "--task", task, "--preset", name]) == 0
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(capsys.readouterr().out)
+        expected = preset().run.to_dict()
+        assert spec.run_config.load(path).to_dict() == expected
+        assert expected != spec.run_config().to_dict()  # a preset differs from the defaults
+
+
+def test_config_applies_set(tmp_path, capsys):
+    assert main(["config", "--set", "train.steps=7", "--set", "model.n_points=48"]) == 0
+    d = yaml.safe_load(capsys.readouterr().out)
+    assert d["train"]["steps"] == 7 and d["model"]["n_points"] == 48

@@ -9,17 +9,34 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.models.backbones import BackboneSpec
-from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+from ssconv_jax.models.configs import EncoderConfig, InstancePoseConfig, SteeringConfig
+from ssconv_jax.models.instance import InstancePoseNet
 
 TINY_SPEC = BackboneSpec("tiny", (((1, 1, 1, 1),), ((1, 1, 1, 1),), ((2, 2, 2, 2),)))
 N_POINTS = 96
+
+
+_ENCODER_KEYS = {f.name for f in __import__("dataclasses").fields(EncoderConfig)}
+
+
+def nested(two_stage: bool = True, head: str | None = None, head_hidden=None, steer_levels=None,
+           n_iter=None, steer_capacities=None, dilate_capacities=None, **kw) -> dict:
+    """Flat test shorthands -> the composed config's dict (encoder / head / steering parts)."""
+    enc = {k: kw.pop(k) for k in list(kw) if k in _ENCODER_KEYS}
+    d = dict(kw, encoder=enc)
+    d["head"] = {k: v for k, v in (("kind", head), ("hidden", head_hidden)) if v is not None}
+    steer = {k: v for k, v in (("levels", steer_levels), ("n_iter", n_iter),
+                               ("capacities", steer_capacities),
+                               ("dilate_capacities", dilate_capacities)) if v is not None}
+    d["steering"] = steer if two_stage else None
+    return d
 
 
 def tiny_config(**kw) -> InstancePoseConfig:
     base = dict(object_ids=(3, 7), backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=N_POINTS,
                 head_hidden=("8x0e + 4x1o",), dropout=0.0)
     base.update(kw)
-    return InstancePoseConfig(**base)
+    return InstancePoseConfig.from_dict(nested(**base))
 
 
 def surface_cloud(seed: int, n: int = N_POINTS, center=(0.05, -0.02, 0.7)):

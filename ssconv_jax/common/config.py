@@ -4,6 +4,7 @@
 before the constructor (and its own ``__post_init__`` range checks) runs:
 
 * an unknown key is an error that names it and lists the known ones;
+* a nested dict overrides the field's default value key by key (missing keys keep it);
 * values are converted to the annotated type where that is lossless (``"1e-3"`` -> float, a
   YAML list -> tuple, a nested dict -> the nested config) and refused otherwise, with a message
   ``Cls.field: expected ..., got ...``; booleans are never taken for numbers;
@@ -127,7 +128,9 @@ def _convert(value, tp, where: str):
             return value
         if isinstance(value, Mapping):
             build = getattr(tp, "from_dict", None)
-            return build(value) if build is not None else config_from_dict(tp, value, where)
+            if build is None or getattr(build, "__func__", None) is ConfigMixin.from_dict.__func__:
+                return config_from_dict(tp, value, where)  # messages keep the full key path
+            return build(value)
         raise _Mismatch
     origin = typing.get_origin(tp)
     if tp is tuple or origin is tuple:
@@ -173,6 +176,11 @@ def config_from_dict(cls, data: Mapping[str, Any], where: str | None = None):
     for name, value in data.items():
         tp = hints.get(name, Any)
         key = f"{where}.{name}"
+        base = _field_default(fields[name])
+        if isinstance(value, Mapping) and dataclasses.is_dataclass(base) and not isinstance(base, type):
+            # a partial nested dict overrides the field's own default (e.g. the tracking run's
+            # model defaults), not the nested class's defaults
+            value = _merged(config_to_dict(base), value)
         try:
             kwargs[name] = _convert(value, tp, key)
         except _Mismatch:
@@ -184,6 +192,21 @@ def config_from_dict(cls, data: Mapping[str, Any], where: str | None = None):
     except (TypeError, ValueError) as e:
         msg = str(e)
         raise ConfigError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+
+
+def _field_default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _merged(base: dict, update: Mapping) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _merged(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def config_to_dict(config) -> dict[str, Any]:

@@ -7,6 +7,8 @@ for Tensor-to-Point.
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -99,6 +101,7 @@ class Backbone(nn.Module):
     """
 
     spec: BackboneSpec
+    _: dataclasses.KW_ONLY
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
     dropout: float = 0.015

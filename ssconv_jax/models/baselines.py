@@ -28,6 +28,8 @@ rotations on even-sized grids.
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import e3nn_jax as e3nn
@@ -111,6 +113,7 @@ class SteerableDenseConv(nn.Module):
     parameter, same basis) applied densely by ``lax.conv_general_dilated``."""
 
     irreps_out: object
+    _: dataclasses.KW_ONLY
     kernel_size: int = 3
     parity: bool = False
     band_limit: Sequence[int] | None = None
@@ -131,6 +134,7 @@ class PlainConv(nn.Module):
     norm follows), applied sparsely over a rulebook or densely to a grid."""
 
     features: int
+    _: dataclasses.KW_ONLY
     kernel_size: int = 3
 
     @nn.compact
@@ -151,6 +155,7 @@ class _DenseBlock(nn.Module):
     """One dense block, parameter names as SSConvBlock's: conv -> norm -> gate / ReLU -> dropout."""
 
     irreps_out: object
+    _: dataclasses.KW_ONLY
     steerable: bool
     dropout: float
     momentum: float
@@ -177,6 +182,7 @@ class _DenseBlock(nn.Module):
 
 class _DenseNet(nn.Module):
     stages: Sequence[Sequence[object]]
+    _: dataclasses.KW_ONLY
     steerable: bool
     pool_last: bool
     dropout: float
@@ -192,8 +198,8 @@ class _DenseNet(nn.Module):
             sites = stage_in[s]
             mask = _occupancy(sites)
             for b, irr in enumerate(stage):
-                y = _DenseBlock(irr, self.steerable, self.dropout, self.momentum, self.masked,
-                                name=f"stage{s}_block{b}")(grid, mask, irreps, train)
+                y = _DenseBlock(irr, steerable=self.steerable, dropout=self.dropout,
+                                momentum=self.momentum, masked=self.masked, name=f"stage{s}_block{b}")(grid, mask, irreps, train)
                 if self.residual and e3nn.Irreps(irr) == irreps:
                     y = y + grid
                 grid, irreps = y, e3nn.Irreps(irr)
@@ -221,6 +227,7 @@ class DenseBackbone(nn.Module):
     """
 
     spec: BackboneSpec
+    _: dataclasses.KW_ONLY
     steerable: bool = True
     level_capacities: Sequence[int] | None = None
     dropout: float = 0.015
@@ -234,13 +241,15 @@ class DenseBackbone(nn.Module):
         stages = self.spec.stage_irreps() if self.steerable else [
             [plain_irreps(m) for m in stage] for stage in self.spec.stages]
         stage_in, levels = level_sites(st, self.spec, self.level_capacities)
-        outs = _DenseNet(stages, self.steerable, self.spec.pool_last, self.dropout, self.momentum,
-                         self.masked, self.spec.residual, name="net")(st, stage_in, train)
+        outs = _DenseNet(stages, steerable=self.steerable, pool_last=self.spec.pool_last,
+                         dropout=self.dropout, momentum=self.momentum, masked=self.masked,
+                         residual=self.spec.residual, name="net")(st, stage_in, train)
         return [lv.with_features(read_back(g, lv), irr) for lv, (g, irr) in zip(levels, outs, strict=True)]
 
 
 class _SparsePlainBlock(nn.Module):
     irreps_out: object
+    _: dataclasses.KW_ONLY
     dropout: float
     momentum: float
     dataflow: str
@@ -258,6 +267,7 @@ class _SparsePlainBlock(nn.Module):
 
 class _SparsePlainNet(nn.Module):
     stages: Sequence[Sequence[object]]
+    _: dataclasses.KW_ONLY
     pool_last: bool
     level_capacities: Sequence[int] | None
     pair_capacity: Sequence[int | None] | None
@@ -273,8 +283,8 @@ class _SparsePlainNet(nn.Module):
             pcap = None if self.pair_capacity is None else self.pair_capacity[s]
             rb = conv_rulebook(x, 3, "submanifold", pair_capacity=pcap)
             for b, irr in enumerate(stage):
-                y = _SparsePlainBlock(irr, self.dropout, self.momentum, self.dataflow,
-                                      name=f"stage{s}_block{b}")(x, rb, train)
+                y = _SparsePlainBlock(irr, dropout=self.dropout, momentum=self.momentum,
+                                      dataflow=self.dataflow, name=f"stage{s}_block{b}")(x, rb, train)
                 if self.residual and y.irreps == x.irreps:
                     y = y.with_features(y.features + x.features)
                 x = y
@@ -291,6 +301,7 @@ class SparsePlainBackbone(nn.Module):
     sites, ReLU, channel dropout (one draw per sample and channel, as FieldDropout)."""
 
     spec: BackboneSpec
+    _: dataclasses.KW_ONLY
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
     dropout: float = 0.015
@@ -300,9 +311,11 @@ class SparsePlainBackbone(nn.Module):
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
         stages = [[plain_irreps(m) for m in stage] for stage in self.spec.stages]
-        return _SparsePlainNet(stages, self.spec.pool_last, self.level_capacities, self.pair_capacity,
-                               self.dropout, self.momentum, self.dataflow, self.spec.residual,
-                               name="net")(st, train)
+        return _SparsePlainNet(stages, pool_last=self.spec.pool_last,
+                               level_capacities=self.level_capacities,
+                               pair_capacity=self.pair_capacity, dropout=self.dropout,
+                               momentum=self.momentum, dataflow=self.dataflow,
+                               residual=self.spec.residual, name="net")(st, train)
 
 
 def make_backbone(variant: str, spec: BackboneSpec, level_capacities=None, *, dropout: float = 0.015,
@@ -311,12 +324,13 @@ def make_backbone(variant: str, spec: BackboneSpec, level_capacities=None, *, dr
     """The backbone module of ``variant`` (one of VARIANTS); all are called ``(st, train)`` and
     return the list of feature levels (SparseTensors on the same sites)."""
     if variant == "ss":
-        return Backbone(spec, level_capacities, pair_capacity, dropout=dropout, dataflow=dataflow,
-                        momentum=momentum, name=name)
+        return Backbone(spec, level_capacities=level_capacities, pair_capacity=pair_capacity,
+                        dropout=dropout, dataflow=dataflow, momentum=momentum, name=name)
     if variant == "sp":
-        return SparsePlainBackbone(spec, level_capacities, pair_capacity, dropout, dataflow, momentum,
-                                   name=name)
+        return SparsePlainBackbone(spec, level_capacities=level_capacities,
+                                   pair_capacity=pair_capacity, dropout=dropout, dataflow=dataflow,
+                                   momentum=momentum, name=name)
     if variant in ("st", "dense"):
-        return DenseBackbone(spec, variant == "st", level_capacities, dropout, momentum, masked,
-                             name=name)
+        return DenseBackbone(spec, steerable=variant == "st", level_capacities=level_capacities,
+                             dropout=dropout, momentum=momentum, masked=masked, name=name)
     raise ValueError(f"variant: unknown {variant!r}; choose one of {VARIANTS}")

@@ -18,12 +18,15 @@ so they do not change when the input rotates.
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import e3nn_jax as e3nn
 import flax.linen as nn
 import jax.numpy as jnp
 
+from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.core.rotations import gram_schmidt
 
 __all__ = ["EquivariantPoseHead", "MLPPoseHead", "HEADS", "pose_from_votes"]
@@ -41,14 +44,14 @@ def pose_from_votes(vectors, rel, center, valid, scale: float):
 
     vectors: (B, N, 3, 3) = [offset, a, b] per point; rel: (B, N, 3) positions relative to
     ``center`` (B, 3) in units of ``scale`` metres; valid: (B, N).
+
+    t = center + scale * mean over valid points of (rel + offset): each point votes for the
+    object centre. R = Gram-Schmidt of the means of the unit a and b votes (columns 0 and 1).
     """
-    w = valid.astype(vectors.dtype)[..., None]
-    cnt = jnp.maximum(jnp.sum(w, axis=1), 1.0)
-    t = center + scale * jnp.sum((rel + vectors[:, :, 0]) * w, axis=1) / cnt
+    t = center + scale * masked_mean(rel + vectors[:, :, 0], valid, axis=1)
 
     def unit_mean(v):
-        v = v / jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-12)
-        return jnp.sum(v * w, axis=1) / cnt
+        return masked_mean(v / jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-12), valid, axis=1)
 
     return gram_schmidt(unit_mean(vectors[:, :, 1]), unit_mean(vectors[:, :, 2])), t
 
@@ -70,6 +73,7 @@ class EquivariantPoseHead(nn.Module):
     """
 
     irreps_in: object
+    _: dataclasses.KW_ONLY
     n_objects: int = 1
     hidden: Sequence[str] = ("64x0e + 32x1o + 16x2e", "64x0e + 32x1o")
     n_scalars: int = 0
@@ -94,6 +98,7 @@ class MLPPoseHead(nn.Module):
     """The original's head: MLP on [rel, features] (all channels as numbers) -> offset and 6D."""
 
     irreps_in: object = None
+    _: dataclasses.KW_ONLY
     n_objects: int = 1
     hidden: Sequence[int] = (256, 128)
     n_scalars: int = 0

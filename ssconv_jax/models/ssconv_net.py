@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import flax.linen as nn
@@ -28,6 +30,7 @@ class SSConvNet(nn.Module):
     """
 
     stages: Sequence[Sequence[object]]
+    _: dataclasses.KW_ONLY
     kernel_size: int = 3
     dropout: float = 0.015
     parity: bool = False
@@ -47,7 +50,7 @@ class SSConvNet(nn.Module):
             pcap = None if self.pair_capacity is None else self.pair_capacity[s]
             rb = conv_rulebook(x, self.kernel_size, "submanifold", pair_capacity=pcap)
             for b, irreps in enumerate(stage):
-                y = SSConvBlock(irreps, self.kernel_size, dropout=self.dropout,
+                y = SSConvBlock(irreps, kernel_size=self.kernel_size, dropout=self.dropout,
                                 parity=self.parity, dataflow=self.dataflow,
                                 momentum=self.momentum, name=f"stage{s}_block{b}")(x, rb, train=train)
                 if self.residual and y.irreps == x.irreps:

@@ -9,6 +9,8 @@ t -> Q t), q and the steered features are unchanged, so whatever follows is inva
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 from typing import Sequence
 
@@ -53,6 +55,7 @@ class FeatureSteering(nn.Module):
     """
 
     level_irreps: Sequence[object]
+    _: dataclasses.KW_ONLY
     voxel_sizes: Sequence[float]
     grid_shapes: Sequence[Sequence[int]]
     capacities: Sequence[int]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import flax.linen as nn
@@ -26,6 +28,7 @@ class SSConvBlock(nn.Module):
     """
 
     irreps_out: object
+    _: dataclasses.KW_ONLY
     kernel_size: int = 3
     mode: str = "submanifold"
     out_capacity: int | None = None
@@ -40,9 +43,9 @@ class SSConvBlock(nn.Module):
     def __call__(self, st: SparseTensor, rulebook: Rulebook | None = None,
                  train: bool = True) -> SparseTensor:
         irreps_out = as_irreps(self.irreps_out, "irreps_out")
-        x = SSConv(gate_irreps(irreps_out), self.kernel_size, self.mode, self.out_capacity,
-                   self.parity, self.band_limit, self.sigma, dataflow=self.dataflow,
-                   name="conv")(st, rulebook)
+        x = SSConv(gate_irreps(irreps_out), kernel_size=self.kernel_size, mode=self.mode,
+                   out_capacity=self.out_capacity, parity=self.parity, band_limit=self.band_limit,
+                   sigma=self.sigma, dataflow=self.dataflow, name="conv")(st, rulebook)
         x = SteerableBatchNorm(momentum=self.momentum, name="norm")(x, use_running_average=not train)
         x = x.with_features(gate(x.features, irreps_out), irreps_out)
         if self.dropout > 0:

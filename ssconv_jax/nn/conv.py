@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Sequence
 
 import flax.linen as nn
@@ -34,6 +36,7 @@ class SSConv(nn.Module):
     """
 
     irreps_out: object
+    _: dataclasses.KW_ONLY
     kernel_size: int = 3
     mode: str = "submanifold"
     out_capacity: int | None = None

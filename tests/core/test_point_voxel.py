@@ -1,7 +1,5 @@
-"""Voxelisation, Tensor-to-Point interpolation and Feature-Steering against independent checks."""
+"""Voxelisation and Tensor-to-Point interpolation against independent checks."""
 
-import e3nn_jax as e3nn
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,9 +9,7 @@ from scipy.ndimage import map_coordinates
 from ssconv_jax.core.equivariance import grid_rotations, rotate_sparse
 from ssconv_jax.core.point_voxel import point_features, tensor_to_point, trilinear_interpolate, voxelize
 from ssconv_jax.core.sparse import SparseTensor
-from ssconv_jax.models.backbones import Backbone
-from ssconv_jax.models.steering import FeatureSteering
-from tests.pose_helpers import TINY_SPEC, surface_cloud
+from tests.pose_helpers import surface_cloud
 
 _vox = jax.jit(voxelize, static_argnames=("voxel_size", "spatial_shape", "capacity", "irreps"))
 
@@ -85,56 +81,6 @@ def test_trilinear_renormalises_over_active_sites_and_commutes_with_grid_rotatio
         fr, _ = trilinear_interpolate(rst, jnp.asarray(gr, jnp.float32))
         D = np.asarray(irreps.D_from_matrix(jnp.asarray(R, jnp.float32)))
         np.testing.assert_allclose(np.asarray(fr), np.asarray(f) @ D.T, atol=1e-5)
-
-
-class _SteerProbe(nn.Module):
-    """Backbone -> Tensor-to-Point -> Feature-Steering, as in InstancePoseNet."""
-
-    @nn.compact
-    def __call__(self, points, rgb, R, t):
-        valid = jnp.ones(points.shape[:2], bool)
-        vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, 0.02, (16, 16, 16)))(
-            points, point_features(rgb, valid), valid)
-        levels = Backbone(TINY_SPEC, dropout=0.0, name="backbone")(vg.st, train=False)
-        sizes = [0.02 * s for s in TINY_SPEC.level_strides()]
-        feats = [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point([st], p, o, [vs], v))(
-            st, points, vg.origin, valid) for st, vs in zip(levels, sizes, strict=True)]
-        shapes = [(16 // s,) * 3 for s in TINY_SPEC.level_strides()]
-        steer = FeatureSteering([str(x.irreps) for x in levels], sizes, shapes, [96] * 3, [400, 216, 64],
-                                dropout=0.0, name="steering")
-        return steer(feats, points, valid, R, t, train=False)[1]
-
-
-def test_steering_a_posed_input_gives_the_features_of_the_input():
-    pts, rgb = surface_cloud(5, center=(0.0, 0.0, 0.0))
-    pts, rgb = pts[None], rgb[None]
-    probe = _SteerProbe()
-    eye = jnp.eye(3)[None]
-    zero = jnp.zeros((1, 3))
-    variables = probe.init(jax.random.PRNGKey(0), pts, rgb, eye, zero)
-    run = jax.jit(probe.apply)
-    base = np.asarray(run(variables, pts, rgb, eye, zero))
-    t = jnp.asarray([[0.25, -0.125, 0.75]])  # exactly representable offsets
-    worst = 0.0
-    for Q in grid_rotations()[1:]:
-        Q = jnp.asarray(Q, jnp.float32)
-        posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
-        out = np.asarray(run(variables, posed, rgb, Q[None], t))
-        worst = max(worst, float(np.abs(out - base).max()))
-    assert worst < 1e-4 * max(1.0, np.abs(base).max()), worst
-    # continuous rotations: approximate (the voxel grid is not rotation invariant); reported
-    errs = []
-    for Q in e3nn.rand_matrix(jax.random.PRNGKey(1), (4,)):
-        posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
-        out = np.asarray(run(variables, posed, rgb, Q[None], t))
-        errs.append(np.linalg.norm(out - base) / np.linalg.norm(base))
-    print(f"steering, continuous rotations: relative error {np.mean(errs):.3f} (mean of 4)")
-    assert np.mean(errs) < 1.0  # same order as the features, not garbage
-    # and the check is sensitive: steering with the wrong pose breaks the equality
-    Q = jnp.asarray(grid_rotations()[3], jnp.float32)
-    posed = jnp.einsum("ij,bnj->bni", Q, pts) + t[:, None]
-    wrong = np.asarray(run(variables, posed, rgb, eye, t))
-    assert np.abs(wrong - base).max() > 1e-2
 
 
 def test_nearest3_matches_brute_force_knn_and_commutes_with_grid_rotations():

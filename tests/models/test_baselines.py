@@ -16,7 +16,10 @@ from ssconv_jax.core.pool import avg_pool
 from ssconv_jax.core.sparse import SparseTensor
 from ssconv_jax.models.backbones import BACKBONES, BackboneSpec
 from ssconv_jax.models.baselines import dense_avg_pool, dense_conv, make_backbone, plain_irreps
-from tests.pose_helpers import batch_of, surface_cloud, tiny_config
+from ssconv_jax.models.category import CategoryPoseNet
+from ssconv_jax.models.instance import InstancePoseNet
+from ssconv_jax.models.configs import CategoryPoseConfig, InstancePoseConfig, tracking_config
+from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, nested, surface_cloud, tiny_config
 
 SPEC = BackboneSpec("tiny2", (((1, 1, 1, 1),), ((1, 1, 1, 1), (1, 1, 1, 1)), ((2, 2, 2, 2),)),
                     residual=True)
@@ -132,15 +135,35 @@ def test_parameter_counts():
 
 
 def test_variant_in_the_pose_network():
-    from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
-
     cfg = tiny_config(variant="st", two_stage=False, head="mlp", head_hidden=(8,))
     net = InstancePoseNet(cfg)
     args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
     v = net.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, *args, train=False)
     out = net.apply(v, *args, train=False)
     assert out["R"].shape == (2, 3, 3) and np.all(np.isfinite(out["t"]))
-    with pytest.raises(ValueError, match="single-stage"):
-        InstancePoseConfig(variant="sp", two_stage=True)
-    with pytest.raises(ValueError, match="variant"):
-        InstancePoseConfig(variant="nope", two_stage=False)
+    with pytest.raises(ValueError, match="encoder.variant 'sp': only one stage"):
+        InstancePoseConfig.from_dict({"encoder": {"variant": "sp"}})
+    with pytest.raises(ValueError, match="EncoderConfig.variant: unknown 'nope'"):
+        InstancePoseConfig.from_dict({"encoder": {"variant": "nope"}, "steering": None})
+
+
+@pytest.mark.parametrize("variant", ["sp", "dense"])
+def test_category_and_tracking_nets_build_the_requested_backbone(variant):
+    """CategoryPoseConfig(variant=...) used to be accepted and silently build SS-Conv: the
+    encoder now builds the variant's backbone (its parameter count says which), and two stages
+    with a non-SS backbone are refused."""
+    def n_params(cfg):
+        args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
+        shapes = jax.eval_shape(lambda: CategoryPoseNet(cfg).init(
+            {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, *args, train=False))
+        return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes["params"]["encoder"]))
+
+    flat = dict(object_ids=(1, 6), backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=N_POINTS,
+                head="mlp", head_hidden=(8,), dropout=0.0, two_stage=False)
+    ss = n_params(CategoryPoseConfig.from_dict(nested(**flat)))
+    other = n_params(CategoryPoseConfig.from_dict(nested(**flat, variant=variant)))
+    tracking = tracking_config(encoder={"backbone": TINY_SPEC, "grid": 16, "variant": variant})
+    assert tracking.encoder.variant == variant
+    assert n_params(tracking) == other != ss
+    with pytest.raises(ValueError, match=f"encoder.variant '{variant}': only one stage"):
+        CategoryPoseConfig.from_dict(nested(**{**flat, "two_stage": True}, variant=variant))

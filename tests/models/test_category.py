@@ -10,15 +10,18 @@ import numpy as np
 import pytest
 
 from ssconv_jax.core.equivariance import grid_rotations
-from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet, tracking_config
-from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, surface_cloud
+from ssconv_jax.models.category import CategoryPoseNet
+from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
+from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, nested, surface_cloud
 
 
 def _config(**kw):
     base = dict(object_ids=(1, 6), backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=N_POINTS,
-                head_hidden=("8x0e + 4x1o",), dropout=0.0, steer_voxel_size=0.15)
+                head_hidden=("8x0e + 4x1o",), dropout=0.0)
     base.update(kw)
-    return CategoryPoseConfig(**base)
+    d = nested(**base)
+    d["steering"]["voxel_size"] = 0.15
+    return CategoryPoseConfig.from_dict(d)
 
 
 @functools.lru_cache(maxsize=None)
@@ -83,7 +86,11 @@ def test_mlp_head_is_not_equivariant():
 
 
 def test_tracking_config_is_one_stage_in_normalised_units():
-    cfg = tracking_config(backbone=TINY_SPEC, grid=16, voxel_size=1.5 / 16)
+    cfg = tracking_config(encoder={"backbone": TINY_SPEC, "grid": 16, "voxel_size": 1.5 / 16})
     assert not cfg.two_stage and cfg.size_ref == pytest.approx(1 / np.sqrt(3))
+    assert tracking_config().encoder.grid == 32 and tracking_config().steering is None
+    # a partial dict overrides the tracking defaults field by field (not the class defaults)
+    assert CategoryPoseConfig.from_dict({**tracking_config().to_dict(), "head": {"kind": "mlp"}}) \
+        == tracking_config(head={"kind": "mlp"})
     with pytest.raises(ValueError, match="object_ids"):
         CategoryPoseConfig(object_ids=())

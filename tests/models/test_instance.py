@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ssconv_jax.core.equivariance import grid_rotations
-from ssconv_jax.models.instance import InstancePoseConfig
+from ssconv_jax.models.configs import InstancePoseConfig
 from tests.pose_helpers import batch_of, surface_cloud, tiny_config, tiny_net
 
 ROTS = grid_rotations()
@@ -51,13 +51,19 @@ def test_config_round_trip_and_errors():
     cfg = tiny_config(steer_levels=(0,))
     again = InstancePoseConfig.from_dict(cfg.to_dict())
     assert again == cfg
-    with pytest.raises(ValueError, match="head"):
+    with pytest.raises(ValueError, match="HeadConfig.kind: unknown 'transformer'"):
         tiny_config(head="transformer")
     with pytest.raises(ValueError, match="backbone"):
-        InstancePoseConfig(backbone="resnet")
-    with pytest.raises(ValueError, match="steer_levels"):
+        InstancePoseConfig.from_dict({"encoder": {"backbone": "resnet"}})
+    with pytest.raises(ValueError, match="steering.levels"):
         tiny_config(steer_levels=(5,))
-    with pytest.raises(ValueError, match="level_capacities"):
+    with pytest.raises(ValueError, match="EncoderConfig.level_capacities"):
         tiny_config(level_capacities=(8, 8))
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key"):
         InstancePoseConfig.from_dict({"voxelsize": 1})
+    with pytest.raises(ValueError, match="InstancePoseConfig.encoder.grid: expected an int, got 'abc'"):
+        InstancePoseConfig.from_dict({"encoder": {"grid": "abc"}})
+    with pytest.raises(ValueError, match="EncoderConfig.grid: must be an even number"):
+        InstancePoseConfig.from_dict({"encoder": {"grid": 0}})
+    with pytest.raises(ValueError, match="must be a finite number"):
+        InstancePoseConfig.from_dict({"encoder": {"voxel_size": float("nan")}})

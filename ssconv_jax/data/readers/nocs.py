@@ -36,7 +36,10 @@ from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.sample import EmptySampleError, as_matrix, check_choice, read_json
 
+#: class names by NOCS class id (0 = background / distractor)
 NOCS_CLASSES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
+#: the object class ids: bottle, bowl, camera, can, laptop, mug
+NOCS_CLASS_IDS = (1, 2, 3, 4, 5, 6)
 #: classes symmetric about their y axis (the mug only when its handle is not visible)
 NOCS_SYMMETRIC = (1, 2, 4)
 NOCS_MUG = 6
@@ -48,6 +51,13 @@ NOCS_IMAGE_SIZE = (640, 480)  # width, height
 MASK_BACKGROUND = 255
 
 _FRAME_RE = re.compile(r"^(\d{4})_color\.png$")
+
+
+def is_nocs_symmetric(class_id: int, handle_visible: bool = True) -> bool:
+    """Whether NOCS class ``class_id`` is treated as continuously symmetric about its y axis (labels
+    canonicalised, IoU maximised over y rotations, rotation error between the y axes): bottle,
+    bowl and can always; the mug only when its handle is not visible (``handle_visible=False``)."""
+    return int(class_id) in NOCS_SYMMETRIC or (int(class_id) == NOCS_MUG and not handle_visible)
 
 
 @dataclass(frozen=True)

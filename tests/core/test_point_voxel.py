@@ -1,5 +1,6 @@
 """Voxelisation and Tensor-to-Point interpolation against independent checks."""
 
+import e3nn_jax as e3nn
 import jax
 import jax.numpy as jnp
 import numpy as np

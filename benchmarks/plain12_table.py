@@ -192,7 +192,7 @@ def main() -> None:
     fwd = {}
     for v in variants:
         net, variables, cfg = load_instance_model(res["variants"][v]["run_dir"], "latest")
-        b = add_model_inputs(collate([make_example(s, rng, cfg.model.n_points, 16) for s in pick]),
+        b = add_model_inputs(collate([make_example(s, rng, cfg.model.encoder.n_points, 16) for s in pick]),
                              cfg.model.object_ids)
         inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]
         run = eval_apply(cfg.model)

@@ -362,9 +362,10 @@ output irreps per l (here l <= 3). Two stages with 2^3 pooling between them on a
 to keep compilation and training within a minute on a CPU."""),
     ("code", """spec = BackboneSpec("nb_tiny", (((2, 2, 1, 1),), ((4, 2, 2, 1),)))
 run = InstanceRunConfig.from_dict({
-    "model": {"backbone": {"name": spec.name, "stages": spec.stages},
-              "head": "mlp", "head_hidden": [32], "voxel_size": 0.02, "grid": 16, "n_points": 128,
-              "two_stage": False, "bn_momentum": 0.9, "dropout": 0.0},
+    "model": {"encoder": {"backbone": {"name": spec.name, "stages": spec.stages}, "voxel_size": 0.02,
+                          "grid": 16, "n_points": 128, "bn_momentum": 0.9, "dropout": 0.0},
+              "head": {"kind": "mlp", "hidden": [32]},
+              "steering": None},  # one stage
     "train": {"steps": 60, "batch_size": 8, "lr": 0.01, "log_every": 5, "checkpoint_every": 60},
     "n_model_points": 64, "val_fraction": 0.0,
 })
@@ -392,7 +393,8 @@ print(f"mean ADD(-S) accuracy on {len(res.rows)} test clouds: {100 * res.mean_ac
 
 net, variables, cfg = load_instance_model(work / "run", which="latest")
 predict = make_predictor(net, variables)
-batch = collate([make_example(s, np.random.default_rng(0), cfg.model.n_points, 256) for s in test_samples])
+n_points = cfg.model.encoder.n_points
+batch = collate([make_example(s, np.random.default_rng(0), n_points, 256) for s in test_samples])
 R_pred, t_pred = predict(batch)
 i = 0
 R_true, t_true, cloud, model = batch["R"][i], batch["t"][i], batch["points"][i], batch["model_points"][i]

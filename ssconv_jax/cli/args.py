@@ -65,7 +65,7 @@ def add_set(parser: argparse.ArgumentParser) -> None:
     """``--set KEY=VALUE`` (repeatable) run-config overrides."""
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
                         help="override a run-config entry, value parsed as YAML, e.g. "
-                             "--set train.steps=300 --set model.head=mlp (repeatable; "
+                             "--set train.steps=300 --set model.head.kind=mlp (repeatable; "
                              "`ssconv-jax config` prints every key)")
 
 

@@ -21,7 +21,8 @@ from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.metrics.nocs_map import evaluate_nocs
 from ssconv_jax.metrics.pose import rotation_error_deg
-from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet
+from ssconv_jax.models.category import CategoryPoseNet
+from ssconv_jax.models.configs import CategoryPoseConfig
 from ssconv_jax.pipelines.category_task import (
     CategoryBatches,
     category_task,
@@ -93,7 +94,7 @@ def _build_model(config: CategoryRunConfig, model: CategoryPoseConfig, samples):
 
 
 def _batches(config: CategoryRunConfig, model: CategoryPoseConfig, samples):
-    return CategoryBatches(samples, model.object_ids, config.train.batch_size, model.n_points,
+    return CategoryBatches(samples, model.object_ids, config.train.batch_size, model.encoder.n_points,
                            seed=config.train.seed)
 
 
@@ -111,7 +112,7 @@ def _task(config: CategoryRunConfig, val_samples):
             r_err, t_err, s_err = [], [], []
             for i in range(0, len(val_eval) - bs + 1, bs):
                 chunk = val_eval[i:i + bs]
-                out = pred(collate_examples([make_category_example(s, rng, model.n_points)
+                out = pred(collate_examples([make_category_example(s, rng, model.encoder.n_points)
                                              for s in chunk], model.object_ids))
                 r_err += list(rotation_error_deg(out["R"], np.stack([s.R for s in chunk]),
                                                  np.asarray([s.symmetric for s in chunk])))
@@ -174,7 +175,7 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
     if not samples:
         raise ValueError(f"dataset: no test instance of the classes {sorted(want)}")
     pred = make_category_predictor(model, variables, n_iter)
-    results, seconds = predict_frames(pred, samples, model.object_ids, model.n_points, batch_size,
+    results, seconds = predict_frames(pred, samples, model.object_ids, model.encoder.n_points, batch_size,
                                       progress=progress)
     ev = evaluate_nocs(results, iou_method=iou_method)
     legacy = evaluate_nocs(results, iou_method="legacy")

@@ -24,7 +24,8 @@ from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.readers.nocs import NocsDataset, instance_points, is_nocs_symmetric, read_gt_json
 from ssconv_jax.metrics.pose import rotation_error_deg_jnp
-from ssconv_jax.models.category import CategoryPoseConfig, CategoryPoseNet
+from ssconv_jax.models.category import CategoryPoseNet
+from ssconv_jax.models.configs import CategoryPoseConfig
 from ssconv_jax.pipelines.scaffold import (
     StepBatches,
     augment,
@@ -220,7 +221,7 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
             stages.append(("2", out["R"], out["t"], out["s"], out["nocs"]))
         total, metrics = 0.0, {}
         for tag, R, t, s, nocs in stages:
-            rot, tr, sz = _pose_size_loss(R, t, s, b, cfg.scale)
+            rot, tr, sz = _pose_size_loss(R, t, s, b, cfg.encoder.scale)
             for name, x in (("rot", rot), ("trans", tr), ("size", sz)):
                 metrics[f"{name}{tag}"] = masked_mean(x, v)
             total = total + masked_mean(rot + tr + sz, v)
@@ -228,7 +229,7 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
                 ln = masked_mean(_nocs_loss(nocs, b), v)
                 total, metrics[f"nocs{tag}"] = total + nocs_weight * ln, ln
         if vote_weight > 0:
-            lv = masked_mean(category_vote_loss(out["votes1"], b, cfg.scale), v)
+            lv = masked_mean(category_vote_loss(out["votes1"], b, cfg.encoder.scale), v)
             total, metrics["votes1"] = total + vote_weight * lv, lv
         diag = jnp.linalg.norm(b["size"], axis=-1)
         metrics["rot_deg"] = masked_mean(rotation_error_deg_jnp(out["R"], b["R"], b["symmetric"]), v)

@@ -27,7 +27,8 @@ from ssconv_jax.data.batching import choose_indices, collate, make_example
 from ssconv_jax.data.readers.bop import BopDataset
 from ssconv_jax.data.sample import EmptySampleError
 from ssconv_jax.metrics.instance_eval import evaluate_predictor
-from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+from ssconv_jax.models.configs import InstancePoseConfig
+from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.driver import Report, TaskHooks, eval_folder, fit
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.instance_task import (
@@ -124,7 +125,7 @@ def _build_model(config: InstanceRunConfig, model: InstancePoseConfig, samples):
 
 
 def _batches(config: InstanceRunConfig, model: InstancePoseConfig, samples):
-    return InstanceBatches(samples, model.object_ids, config.train.batch_size, model.n_points,
+    return InstanceBatches(samples, model.object_ids, config.train.batch_size, model.encoder.n_points,
                            config.n_model_points, seed=config.train.seed)
 
 
@@ -137,7 +138,7 @@ def _task(config: InstanceRunConfig, val_samples):
         def evaluate(state):
             pred = make_predictor(net, {"params": state.params, "batch_stats": state.batch_stats})
             res = evaluate_predictor(pred, val_eval, batch_size=min(16, len(val_eval)),
-                                     n_points=config.model.n_points, progress=False,
+                                     n_points=config.model.encoder.n_points, progress=False,
                                      names={})
             return {"val_accuracy": res.mean_accuracy,
                     "val_rot_deg": float(np.median(res.column("r_err_deg"))),
@@ -197,7 +198,7 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     if names is None:
         names = dataset_object_names(dataset) if dataset is not None else {}
     pred = make_predictor(net, variables, n_iter=n_iter)
-    res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.n_points,
+    res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known})
     out_dir = Path(out_dir) if out_dir else eval_folder(run_dir, dataset, split)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -244,7 +245,7 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
             raise ValueError(f"obj_id: the network knows several objects {ids}; say which one")
         obj_id = ids[0]
     oi = object_index([obj_id], ids)
-    idx, _ = choose_indices(len(points), config.model.n_points, np.random.default_rng(seed))
+    idx, _ = choose_indices(len(points), config.model.encoder.n_points, np.random.default_rng(seed))
     run = checked_predictor(eval_apply(config.model, n_iter), variables, MODEL_KEYS,
                             ("R", "t", "R1", "t1"))
     t0 = time.time()
@@ -266,7 +267,7 @@ def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None,
                              config.mask, progress=False)
     samples = samples[:n_samples]
     rng = np.random.default_rng(0)
-    batch = collate([make_example(s, rng, config.model.n_points, 16) for s in samples])
+    batch = collate([make_example(s, rng, config.model.encoder.n_points, 16) for s in samples])
     return pose_equivariance_error(net, variables, batch)
 
 

@@ -26,7 +26,8 @@ from ssconv_jax.data.batching import make_example
 from ssconv_jax.data.readers.bop import read_models_info
 from ssconv_jax.data.readers.linemod_meta import LINEMOD_DIAMETERS_MM, LINEMOD_NAMES
 from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object
-from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+from ssconv_jax.models.configs import InstancePoseConfig
+from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
 from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
 from ssconv_jax.training.losses import point_matching_loss
@@ -89,7 +90,7 @@ def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0
         l1, _ = point_matching_loss(out["R1"], out["t1"], *args)
         total, metrics = l1, {"add1": l1}
         if vote_weight > 0:
-            lv = vote_loss(out["votes1"], out["rel1"], b, net.config.scale)
+            lv = vote_loss(out["votes1"], out["rel1"], b, net.config.encoder.scale)
             total, metrics["votes1"] = total + vote_weight * lv, lv
         if two:
             l2, _ = point_matching_loss(out["R"], out["t"], *args)

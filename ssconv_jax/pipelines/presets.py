@@ -33,8 +33,14 @@ from pathlib import Path
 from ssconv_jax.common.config import config_to_dict
 from ssconv_jax.data.synth.bop_scenes import SynthConfig, generate_bop_dataset
 from ssconv_jax.data.synth.nocs_scenes import NocsSynthConfig, generate_nocs_dataset
-from ssconv_jax.models.category import CategoryPoseConfig
-from ssconv_jax.models.instance import InstancePoseConfig
+from ssconv_jax.models.configs import (
+    CategoryPoseConfig,
+    EncoderConfig,
+    HeadConfig,
+    InstancePoseConfig,
+    SteeringConfig,
+    tracking_config,
+)
 from ssconv_jax.pipelines.category_run import CategoryRunConfig
 from ssconv_jax.pipelines.driver import DemoConfig
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
@@ -114,8 +120,9 @@ def instance_cpu() -> DemoConfig:
     objects = (2, 4, 8, 11)
     run = InstanceRunConfig(
         objects=objects,
-        model=InstancePoseConfig(n_points=256, grid=32, voxel_size=0.01, head="mlp",
-                                 steer_levels=(0, 1), bn_momentum=0.9, n_iter=2),
+        model=InstancePoseConfig(
+            encoder=EncoderConfig(n_points=256, grid=32, voxel_size=0.01, bn_momentum=0.9),
+            head=HeadConfig(kind="mlp"), steering=SteeringConfig(levels=(0, 1), n_iter=2)),
         train=TrainConfig(steps=1000, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
                           checkpoint_every=250, eval_every=250, out_dir=None),
         eval_samples=64)
@@ -127,7 +134,8 @@ def instance_cpu() -> DemoConfig:
 def instance_gpu() -> DemoConfig:
     """The instance demo on one GPU: the paper's clouds and head (see the module docstring)."""
     run = InstanceRunConfig(
-        model=InstancePoseConfig(n_points=1024, head="equivariant"),
+        model=InstancePoseConfig(encoder=EncoderConfig(n_points=1024),
+                                 head=HeadConfig(kind="equivariant")),
         train=TrainConfig(steps=30000, batch_size=32, lr=0.01, decay_steps=3000, log_every=100,
                           checkpoint_every=2000, eval_every=2000, out_dir=None),
         eval_samples=512)
@@ -137,8 +145,9 @@ def instance_gpu() -> DemoConfig:
 def category_cpu() -> DemoConfig:
     """The category-level demo on 2 CPU cores (see the module docstring)."""
     run = CategoryRunConfig(
-        model=CategoryPoseConfig(n_points=256, grid=32, voxel_size=0.015, head="mlp",
-                                 steer_levels=(0, 1), bn_momentum=0.9, n_iter=2),
+        model=CategoryPoseConfig(
+            encoder=EncoderConfig(n_points=256, grid=32, voxel_size=0.015, bn_momentum=0.9),
+            head=HeadConfig(kind="mlp"), steering=SteeringConfig(levels=(0, 1), n_iter=2)),
         train=TrainConfig(steps=800, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
                           checkpoint_every=400, eval_every=400, out_dir=None),
         eval_samples=96)
@@ -152,7 +161,7 @@ def tracking_cpu() -> DemoConfig:
     base = TrackingRunConfig()
     run = dataclasses.replace(
         base,
-        model=dataclasses.replace(base.model, n_points=256, head="mlp", bn_momentum=0.9),
+        model=tracking_config(encoder={"n_points": 256, "bn_momentum": 0.9}, head={"kind": "mlp"}),
         train=TrainConfig(steps=800, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
                           checkpoint_every=400, eval_every=0, out_dir=None))
     data = NocsDemoData(n_train_scenes=24, n_test_scenes=4, frames_per_scene=16, test_frames=40,

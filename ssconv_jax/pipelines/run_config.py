@@ -73,7 +73,7 @@ def check_run_fields(config) -> None:
 
 
 def apply_overrides(config, overrides):
-    """``["train.steps=100", "model.head=mlp", ...]`` applied to a run config (values parsed as
+    """``["train.steps=100", "model.head.kind=mlp", ...]`` applied to a run config (values parsed as
     YAML); returns a new config of the same type. Errors name the key."""
     d = config.to_dict()
     for item in overrides or ():

@@ -153,29 +153,23 @@ def fill_capacities(model, clouds: Sequence, margin: float = 1.25):
     have no steering levels: their steering capacities are unused).
 
     This function, :func:`fill_size_priors` and :func:`eval_apply` are the only places of the
-    pipelines that read the model config's fields (besides ``n_points`` and ``object_ids``).
+    pipelines that read the model config's fields (besides ``encoder.n_points`` and ``object_ids``).
     """
-    names = ("input_capacity", "level_capacities", "steer_capacities", "dilate_capacities")
-    if all(getattr(model, n) is not None for n in names):
+    enc, st = model.encoder, model.steering
+    if enc.input_capacity is not None and enc.level_capacities is not None and (
+            st is None or (st.capacities is not None and st.dilate_capacities is not None)):
         return model
-    strides = model.spec.level_strides()
-    cap = measure_capacities(clouds, model.n_points, model.voxel_size, model.grid, strides,
-                             margin=margin)
+    strides = enc.level_strides
+    cap = measure_capacities(clouds, enc.n_points, enc.voxel_size, enc.grid, strides, margin=margin)
     steer = cap
-    if model.two_stage and getattr(model, "sigma_clip", None) is not None:
+    if st is not None and getattr(model, "sigma_clip", None) is not None:
         refs = np.linalg.norm(model.size_refs, axis=-1)
         index = {int(c): i for i, c in enumerate(model.object_ids)}
         normed = [_Cloud(np.asarray(c.points) / (model.sigma_clip[0] * refs[index[int(c.obj_id)]]))
                   for c in clouds]
         v0 = model.steer_voxel_sizes[0] / strides[0]  # measure_capacities applies the strides
-        steer = measure_capacities(normed, model.n_points, v0, model.grid, strides, margin=margin)
-    return dataclasses.replace(
-        model,
-        input_capacity=model.input_capacity or cap["input"],
-        level_capacities=model.level_capacities or cap["levels"],
-        steer_capacities=model.steer_capacities or steer["steer"],
-        dilate_capacities=model.dilate_capacities or steer["dilate"],
-    )
+        steer = measure_capacities(normed, enc.n_points, v0, enc.grid, strides, margin=margin)
+    return model.with_capacities(cap["input"], cap["levels"], steer["steer"], steer["dilate"])
 
 
 def fill_size_priors(model, size_of: Callable[[int], tuple]):
@@ -219,5 +213,5 @@ def check_overflow(step: int, metrics) -> None:
     if float(metrics.get("overflow", 0.0)) > 0:
         raise CapacityOverflowError(
             f"step {step}: a cloud needed more rows than a level capacity of the network; "
-            "rerun with larger capacities (model.level_capacities / steer_capacities / "
+            "rerun with larger capacities (model.encoder.level_capacities / model.steering.capacities / "
             "dilate_capacities) or a larger capacity margin")

@@ -20,7 +20,8 @@ from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.readers.nocs import NocsDataset
 from ssconv_jax.metrics.tracking import tracking_metrics
-from ssconv_jax.models.category import CategoryPoseNet, TrackingPoseConfig
+from ssconv_jax.models.category import CategoryPoseNet
+from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
 from ssconv_jax.pipelines.category_task import category_task, make_category_predictor
 from ssconv_jax.pipelines.driver import Report, TaskHooks, eval_folder, fit
 from ssconv_jax.pipelines.driver import demo as run_demo
@@ -43,7 +44,7 @@ RESULTS_FILE = "tracking_results.json"
 @dataclass
 class TrackingRunConfig(ConfigMixin):
     """A tracking training run. The model is a one-stage CategoryPoseNet on clouds normalised by
-    the previous box (:class:`~ssconv_jax.models.category.TrackingPoseConfig`).
+    the previous box (:func:`~ssconv_jax.models.configs.tracking_config`).
 
     dataset, train_split / test_split, objects (NOCS class ids): as for the category run.
     perturb_*: how far the simulated previous estimate is from the truth in training (angle up
@@ -57,7 +58,7 @@ class TrackingRunConfig(ConfigMixin):
     train_split: str = "real/train"
     test_split: str = "real/test"
     objects: tuple[int, ...] | None = None
-    model: TrackingPoseConfig = field(default_factory=TrackingPoseConfig)
+    model: CategoryPoseConfig = field(default_factory=tracking_config)
     train: TrainConfig = field(default_factory=lambda: TrainConfig(out_dir=None))
     perturb_rot_deg: float = 15.0
     perturb_trans_m: float = 0.03
@@ -81,7 +82,7 @@ def _load_samples(config: TrackingRunConfig, progress: bool):
 
 
 def _example(config: TrackingRunConfig, model, sample, rng) -> dict:
-    return tracking_example(sample, rng, model.n_points, config.perturb_rot_deg,
+    return tracking_example(sample, rng, model.encoder.n_points, config.perturb_rot_deg,
                             config.perturb_trans_m, config.perturb_size_log, config.enlarge)
 
 
@@ -91,7 +92,7 @@ class _Crop:
     obj_id: int
 
 
-def _build_model(config: TrackingRunConfig, model: TrackingPoseConfig, samples):
+def _build_model(config: TrackingRunConfig, model: CategoryPoseConfig, samples):
     # the network sees crops around perturbed estimates: measure the capacities on such crops
     rng = np.random.default_rng(np.random.SeedSequence([config.train.seed, 3]))
     pick = rng.choice(len(samples), min(len(samples), 300), replace=False)
@@ -100,8 +101,8 @@ def _build_model(config: TrackingRunConfig, model: TrackingPoseConfig, samples):
     return fill_capacities(model, crops, margin=config.capacity_margin)
 
 
-def _batches(config: TrackingRunConfig, model: TrackingPoseConfig, samples):
-    return TrackingBatches(samples, model.object_ids, config.train.batch_size, model.n_points,
+def _batches(config: TrackingRunConfig, model: CategoryPoseConfig, samples):
+    return TrackingBatches(samples, model.object_ids, config.train.batch_size, model.encoder.n_points,
                            config.train.seed, config.perturb_rot_deg, config.perturb_trans_m,
                            config.perturb_size_log, config.enlarge)
 
@@ -124,7 +125,7 @@ def train_tracking(config: TrackingRunConfig, out_dir, *, resume: bool = True, p
 
 
 def load_tracking_model(run_dir, which: str = "latest"):
-    """(TrackingPoseConfig, variables, TrackingRunConfig) of a tracking run folder."""
+    """(CategoryPoseConfig, variables, TrackingRunConfig) of a tracking run folder."""
     meta, variables = restore_run(run_dir, "tracking", which)
     config = TrackingRunConfig.from_dict(meta["run"])
     return config.model, variables, config
@@ -151,7 +152,7 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
         raise ValueError("dataset: the run has no dataset; give one")
     ds = NocsDataset(dataset, split)
     pred = make_category_predictor(model, variables)
-    res = track_dataset(pred, ds, model.object_ids, model.n_points, config.track_batch, seed=seed,
+    res = track_dataset(pred, ds, model.object_ids, model.encoder.n_points, config.track_batch, seed=seed,
                         progress=progress, init_noise_m=config.init_noise_m, enlarge=config.enlarge)
     tracks = [t for t in res["tracks"] if t["class_id"] in want]
     metrics = tracking_metrics(tracks)

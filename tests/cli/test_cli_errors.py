@@ -57,9 +57,7 @@ def test_missing_run_folder(tmp_path, capsys):
 
 @pytest.mark.parametrize("item, culprit", [
     ("train.nope=1", "nope"), ("nosection.x=1", "nosection"),
-    pytest.param("model.n_points=abc", "n_points", marks=pytest.mark.xfail(
-        strict=True, reason="InstancePoseConfig.from_dict (models/instance.py) does not check types "
-                            "yet; the generic ssconv_jax.common.config.config_from_dict would")),
+    ("model.encoder.n_points=abc", "n_points"),
     ("train.steps=abc", "steps"), ("steps", "steps"), ("train.steps=0", "steps"),
 ])
 def test_bad_set_key_or_value(item, culprit, tmp_path, capsys):

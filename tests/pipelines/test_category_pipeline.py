@@ -132,15 +132,16 @@ def test_category_samples_reconstruct_the_observed_points(nocs_root):
         assert s.symmetric == is_nocs_symmetric(s.obj_id, s.handle_visible)
 
 
-TINY_SETS = [f"model.backbone={TINY}", "model.n_points=64", "model.head=mlp", "model.head_hidden=[16]",
-             "model.grid=16", "train.steps=2", "train.batch_size=4", "train.log_every=1"]
+TINY_SETS = [f"model.encoder.backbone={TINY}", "model.encoder.n_points=64", "model.head.kind=mlp",
+             "model.head.hidden=[16]", "model.encoder.grid=16", "train.steps=2", "train.batch_size=4",
+             "train.log_every=1"]
 
 
 def test_tracking_train_and_evaluate(nocs_root, tmp_path):
     run = tmp_path / "trk"
     spec = get_task("tracking")
     cfg = apply_overrides(TrackingRunConfig(dataset=str(nocs_root)),
-                          TINY_SETS + ["model.voxel_size=0.09375"])
+                          TINY_SETS + ["model.encoder.voxel_size=0.09375"])
     assert cfg.model.two_stage is False  # the tracking run's model default, kept by the overrides
     spec.train(cfg, run, progress=False)
     rep = spec.evaluate(run, progress=False)
@@ -155,7 +156,8 @@ def test_category_one_stage_train_and_evaluate(nocs_root, tmp_path):
     run = tmp_path / "cat"
     spec = get_task("category")
     cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)),
-                          TINY_SETS + ["model.voxel_size=0.03", "model.two_stage=false", "eval_samples=8"])
+                          TINY_SETS + ["model.encoder.voxel_size=0.03", "model.steering=null",
+                                       "eval_samples=8"])
     spec.train(cfg, run, progress=False)
     meta = json.loads((run / "config.json").read_text())["meta"]
     model = meta["run"]["model"]
@@ -176,7 +178,7 @@ def test_category_two_stage_train_resume_evaluate(nocs_root, tmp_path):
 
     run = tmp_path / "cat2"
     cfg = apply_overrides(CategoryRunConfig(dataset=str(nocs_root)),
-                          TINY_SETS + ["train.steps=3", "model.voxel_size=0.03", "eval_samples=8"])
+                          TINY_SETS + ["train.steps=3", "model.encoder.voxel_size=0.03", "eval_samples=8"])
     first = train_category(cfg, run, progress=False, stop_after=2)  # interrupted after 2 of 3
     assert first["summary"]["steps"] == 2
     get_task("category").train(cfg, run, progress=False)  # resumes from the checkpoint at step 2

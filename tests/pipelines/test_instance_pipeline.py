@@ -201,7 +201,7 @@ def test_demo_end_to_end_tiny(tmp_path):
         run=dataclasses.replace(preset.run, objects=(1, 2)))
     rep = demo_instance(tmp_path / "demo", preset, progress=False, overrides=[
         "train.steps=6", "train.batch_size=4", "train.eval_every=3", "train.checkpoint_every=3",
-        "model.n_points=64"])
+        "model.encoder.n_points=64"])
     assert "mean ADD(-S) accuracy" in rep.text and "mug" in rep.text and "time: data" in rep.text
     summary = json.loads((tmp_path / "demo" / "demo_summary.json").read_text())
     assert summary["n_test"] == 4 and 0.0 <= summary["mean_accuracy"] <= 1.0

@@ -5,7 +5,7 @@ resumed run's config."""
 import pytest
 
 from ssconv_jax.common.config import ConfigError
-from ssconv_jax.models.category import TrackingPoseConfig
+from ssconv_jax.models.configs import CategoryPoseConfig
 from ssconv_jax.pipelines.category_run import CategoryRunConfig
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
 from ssconv_jax.pipelines.run_config import apply_overrides, check_run_fields, config_differences
@@ -13,11 +13,11 @@ from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 
 
 def test_partial_nested_dicts_override_the_fields_default():
-    cfg = TrackingRunConfig.from_dict({"model": {"n_points": 64}, "train": {"steps": 5}})
+    cfg = TrackingRunConfig.from_dict({"model": {"encoder": {"n_points": 64}}, "train": {"steps": 5}})
     default = TrackingRunConfig().model
-    assert isinstance(cfg.model, TrackingPoseConfig) and cfg.model.n_points == 64
-    assert (cfg.model.grid, cfg.model.voxel_size, cfg.model.two_stage) == (
-        default.grid, default.voxel_size, default.two_stage)
+    assert isinstance(cfg.model, CategoryPoseConfig) and cfg.model.encoder.n_points == 64
+    assert (cfg.model.encoder.grid, cfg.model.encoder.voxel_size, cfg.model.two_stage) == (
+        default.encoder.grid, default.encoder.voxel_size, default.two_stage)
     assert cfg.train.steps == 5 and cfg.train.out_dir is None  # the field default, not "runs/train"
 
 
@@ -55,19 +55,17 @@ def test_non_finite_and_tracking_fields():
 
 
 def test_overrides_name_the_key():
-    cfg = apply_overrides(InstanceRunConfig(), ["train.steps=7", "model.head=mlp", "objects=[1, 2]"])
-    assert cfg.train.steps == 7 and cfg.model.head == "mlp" and cfg.objects == (1, 2)
+    cfg = apply_overrides(InstanceRunConfig(), ["train.steps=7", "model.head.kind=mlp", "objects=[1, 2]"])
+    assert cfg.train.steps == 7 and cfg.model.head.kind == "mlp" and cfg.objects == (1, 2)
     for item, match in (("train.nope=1", "train.nope"), ("nosection.x=1", "nosection"),
                         ("steps", "key=value"), ("train.steps=abc", "steps")):
         with pytest.raises(ConfigError, match=match):
             apply_overrides(InstanceRunConfig(), [item])
 
 
-@pytest.mark.xfail(strict=True, reason="InstancePoseConfig.from_dict (models/, being reworked) does "
-                   "not check types yet; drop this mark when model configs use ConfigMixin")
 def test_model_overrides_are_type_checked():
     with pytest.raises(ConfigError, match="n_points"):
-        apply_overrides(InstanceRunConfig(), ["model.n_points=abc"])
+        apply_overrides(InstanceRunConfig(), ["model.encoder.n_points=abc"])
 
 
 def test_config_differences():

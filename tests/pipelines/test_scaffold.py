@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ssconv_jax.core.checks import CapacityOverflowError
-from ssconv_jax.models.category import CategoryPoseConfig
+from ssconv_jax.models.configs import CategoryPoseConfig, EncoderConfig
 from ssconv_jax.pipelines.scaffold import (
     StepBatches,
     check_overflow,
@@ -81,16 +81,18 @@ def test_fill_capacities_measures_only_what_is_missing():
     samples = _samples()
     cfg = tiny_config(n_points=48, voxel_size=0.01)
     full = fill_capacities(cfg, samples)
-    assert full.input_capacity and len(full.level_capacities) == len(TINY_SPEC.stages)
-    assert all(c % 16 == 0 for c in full.level_capacities + full.dilate_capacities)
-    given = dataclasses.replace(cfg, level_capacities=(48, 32, 16))
-    assert fill_capacities(given, samples).level_capacities == (48, 32, 16)
+    enc, st = full.encoder, full.steering
+    assert enc.input_capacity and len(enc.level_capacities) == len(TINY_SPEC.stages)
+    assert all(c % 16 == 0 for c in enc.level_capacities + st.dilate_capacities)
+    given = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, level_capacities=(48, 32, 16)))
+    assert fill_capacities(given, samples).encoder.level_capacities == (48, 32, 16)
     assert fill_capacities(full, []) is full  # nothing to measure
     # the category net's steering levels are measured on clouds divided by the size prior
-    cat = CategoryPoseConfig(object_ids=(3, 7), backbone=TINY_SPEC, n_points=48, grid=16,
-                             voxel_size=0.01, size_ref=((0.1, 0.1, 0.1), (0.2, 0.2, 0.2)))
+    cat = CategoryPoseConfig(object_ids=(3, 7), size_ref=((0.1, 0.1, 0.1), (0.2, 0.2, 0.2)),
+                             encoder=EncoderConfig(backbone=TINY_SPEC, n_points=48, grid=16, voxel_size=0.01))
     c = fill_capacities(cat, samples)
-    assert c.steer_capacities != c.level_capacities or c.dilate_capacities != full.dilate_capacities
+    assert (c.steering.capacities != c.encoder.level_capacities
+            or c.steering.dilate_capacities != st.dilate_capacities)
 
 
 def test_fill_size_priors():

@@ -53,9 +53,18 @@ def test_readme_links_every_notebook_and_document():
         assert f"docs/{name}" in links, f"README does not link docs/{name}"
     for name in NOTEBOOKS:
         assert f"notebooks/{name}" in links, f"README does not link notebooks/{name}"
+
+
+def test_ci_runs_exactly_the_readmes_test_command_in_a_venv():
     text = (ROOT / "README.md").read_text()
-    assert "python3 -m pytest -q -n 2" in text  # what .ci/run runs
-    assert "python3 -m pytest -q -n 2" in (ROOT / ".ci" / "run").read_text()
+    commands = [line.strip() for line in text.splitlines()
+                if line.strip().startswith("python3 -m venv .venv") and "pytest" in line]
+    assert len(commands) == 1, commands  # the README's one test command
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if "pytest" in line and not line.lstrip().startswith("#")]
+    assert ci == commands, (ci, commands)
+    # it makes and uses a venv (PEP 668: no pip install into a stock system Python)
+    assert ". .venv/bin/activate" in commands[0] and "pytest -q -n 2" in commands[0]
 
 
 @pytest.mark.parametrize("name", ["README.md"] + [f"docs/{n}" for n in DOC_FILES])

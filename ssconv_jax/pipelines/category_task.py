@@ -147,6 +147,8 @@ def load_category_samples(root, subset: str, classes=None, max_points: int = 204
 
 
 def make_category_example(sample: CategorySample, rng, n_points: int) -> dict:
+    """One training example of ``sample``: ``n_points`` of its pixels drawn with ``rng``
+    (resampled when it has fewer), their colours and NOCS labels, and its pose, size and class."""
     idx, _ = choose_indices(len(sample.points), n_points, rng)
     return {"points": sample.points[idx], "rgb": sample.colors[idx], "nocs": sample.nocs[idx],
             "obj_id": np.int32(sample.obj_id), "R": sample.R, "t": sample.t,

@@ -33,4 +33,4 @@ def test_preset_config_round_trips(task, tmp_path, capsys):
 def test_config_applies_set(tmp_path, capsys):
     assert main(["config", "--set", "train.steps=7", "--set", "model.encoder.n_points=48"]) == 0
     d = yaml.safe_load(capsys.readouterr().out)
-    assert d["train"]["steps"] == 7 and d["model"]["n_points"] == 48
+    assert d["train"]["steps"] == 7 and d["model"]["encoder"]["n_points"] == 48

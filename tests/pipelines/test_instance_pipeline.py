@@ -22,9 +22,10 @@ from tests.foreign_bop import write_cube_bop_dataset
 from tests.pose_helpers import TINY_SPEC
 
 TINY_RUN = {
-    "model": {"backbone": {"name": "tiny", "stages": [list(map(list, s)) for s in TINY_SPEC.stages]},
-              "voxel_size": 0.01, "grid": 16, "n_points": 64, "head_hidden": ["8x0e + 4x1o"],
-              "steer_levels": [0]},
+    "model": {"encoder": {"backbone": {"name": "tiny",
+                                       "stages": [list(map(list, s)) for s in TINY_SPEC.stages]},
+                          "voxel_size": 0.01, "grid": 16, "n_points": 64},
+              "head": {"hidden": ["8x0e + 4x1o"]}, "steering": {"levels": [0]}},
     "train": {"steps": 4, "batch_size": 2, "log_every": 1, "checkpoint_every": 2, "seed": 3},
     "n_model_points": 32,
     "val_fraction": 0.0,
@@ -139,7 +140,8 @@ def test_run_files(runs):
     meta = json.loads((run_dir / "config.json").read_text())["meta"]
     assert meta["task"] == "instance"
     assert meta["given"]["objects"] is None and meta["run"]["objects"] == [2, 10]  # resolved
-    assert meta["given"]["model"]["input_capacity"] is None and meta["run"]["model"]["input_capacity"]
+    given, resolved = meta["given"]["model"]["encoder"], meta["run"]["model"]["encoder"]
+    assert given["input_capacity"] is None and resolved["input_capacity"]
 
 
 def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign):

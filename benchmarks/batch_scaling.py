@@ -21,6 +21,7 @@ Writes ``benchmarks/results/batch_scaling{,_full}.json`` and ``.png``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -60,7 +61,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from ssconv_jax.data.batching import collate, make_example
-    from ssconv_jax.models.instance import InstancePoseConfig, InstancePoseNet
+    from ssconv_jax.models.configs import EncoderConfig, HeadConfig, InstancePoseConfig
+    from ssconv_jax.models.instance import InstancePoseNet
     from ssconv_jax.pipelines.instance_run import load_split
     from ssconv_jax.pipelines.instance_task import MODEL_KEYS
     from ssconv_jax.pipelines.scaffold import add_model_inputs, fill_capacities
@@ -85,24 +87,25 @@ def main() -> None:
     log(f"batch_scaling ({mode_name}) on {res['machine']['device']}, load {os.getloadavg()[0]:.1f}")
     rng = np.random.default_rng(0)
     for name in nets:
-        base = InstancePoseConfig(object_ids=objects, backbone=name, head="mlp", two_stage=False,
-                                  **mode["model"])
+        base = InstancePoseConfig(object_ids=objects, encoder=EncoderConfig(backbone=name, **mode["model"]),
+                                  head=HeadConfig(kind="mlp"), steering=None)
         base = fill_capacities(base, test_s)
         alive = {"st": True, "ss": True}
         curves = {v: [] for v in alive}
         models = {}
-        b2 = add_model_inputs(collate([make_example(s, rng, base.n_points, 16) for s in test_s[:2]]),
+        b2 = add_model_inputs(collate([make_example(s, rng, base.encoder.n_points, 16) for s in test_s[:2]]),
                               objects)
         for v in alive:
-            net = InstancePoseNet(InstancePoseConfig(**{**base.to_dict(), "variant": v,
-                                                        "backbone": base.spec}))
+            net = InstancePoseNet(dataclasses.replace(base, encoder=dataclasses.replace(
+                base.encoder, variant=v)))
             ex = [jnp.asarray(b2[k]) for k in MODEL_KEYS]
             variables = jax.jit(lambda k, net=net, ex=ex: net.init(
                 {"params": k, "dropout": k}, *ex, train=False))(jax.random.PRNGKey(0))
             fn = jax.jit(lambda var, p, c, m, o, net=net: net.apply(var, p, c, m, o, train=False)["R"])
             models[v] = (fn, variables)
         for B in batches:
-            b = add_model_inputs(collate([make_example(test_s[i % len(test_s)], rng, base.n_points, 16)
+            n = base.encoder.n_points
+            b = add_model_inputs(collate([make_example(test_s[i % len(test_s)], rng, n, 16)
                                           for i in range(B)]), objects)
             inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]
             runs = {}

@@ -89,12 +89,12 @@ def main() -> None:
     data = ensure_data(os.path.join(args.work, f"data_{mode_name}"), MODES[mode_name]["synth"])
     objects = MODES[mode_name]["synth"]["objects"]
     samples = load_split(data, "train", objects, progress=False)
-    cfg = dataclasses.replace(preset.model, object_ids=objects, **MODES[mode_name]["model"])
-    if args.dataflow:
-        cfg = dataclasses.replace(cfg, dataflow=args.dataflow)
-    cfg = fill_capacities(cfg, samples)
+    enc = dataclasses.replace(preset.model.encoder, **MODES[mode_name]["model"],
+                              **({"dataflow": args.dataflow} if args.dataflow else {}))
+    cfg = fill_capacities(dataclasses.replace(preset.model, object_ids=objects, encoder=enc), samples)
+    enc = cfg.encoder
     rng = np.random.default_rng(0)
-    b = add_model_inputs(collate([make_example(samples[i], rng, cfg.n_points, 256)
+    b = add_model_inputs(collate([make_example(samples[i], rng, enc.n_points, 256)
                                   for i in range(batch_size)]), objects)
     inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]
     points, rgb, valid, obj_index = inputs
@@ -109,7 +109,7 @@ def main() -> None:
                        "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
            "config": {**cfg.to_dict(), "batch": batch_size}, "inference": {}, "whole": {}}
     log(f"pipeline_profile ({mode_name}) on {res['machine']['device']}, batch {batch_size}, "
-        f"load {os.getloadavg()[0]:.1f}; capacities {cfg.input_capacity} / {cfg.level_capacities}")
+        f"load {os.getloadavg()[0]:.1f}; capacities {enc.input_capacity} / {enc.level_capacities}")
     R = args.repeats
     parts = res["inference"]
 
@@ -124,12 +124,12 @@ def main() -> None:
 
     # ---- voxelise
     vox = jax.jit(lambda p, c, m: jax.vmap(lambda p, f, v: voxelize(
-        p, f, v, cfg.voxel_size, (cfg.grid,) * 3, capacity=cfg.input_capacity))(p, point_features(c, m), m))
+        p, f, v, enc.voxel_size, (enc.grid,) * 3, capacity=enc.input_capacity))(p, point_features(c, m), m))
     vg = record("voxelise", vox, points, rgb, valid)
     # ---- backbone, component by component, on the real intermediate values
-    spec = cfg.spec
-    bparams = params["backbone"]["net"]
-    lv_caps = cfg.capacities()[0]
+    spec = enc.spec
+    bparams = params["encoder"]["backbone"]["net"]
+    lv_caps = enc.level_caps()
     x, levels, n = vg.st, [], len(spec.stages)
     rb_fn = jax.jit(lambda st: conv_rulebook(st, 3, "submanifold"))
     for s, stage in enumerate(spec.stage_irreps()):
@@ -139,7 +139,7 @@ def main() -> None:
             irr_in, irr_c = x.irreps, gate_irreps(irr)
             kfn = jax.jit(lambda w, a=irr_in, c=irr_c: steerable_kernel(w, a, c, 3))
             kern = record("kernels", kfn, p["conv"]["weights"])
-            cfn = jax.jit(lambda f, rb, k: apply_rulebook(f, rb, k, cfg.dataflow))
+            cfn = jax.jit(lambda f, rb, k: apply_rulebook(f, rb, k, enc.dataflow))
             y = record("convolutions", cfn, x.features, rb, kern)
 
             def norm_gate(y, mask, scale, bias, c=irr_c, o=irr):
@@ -154,27 +154,27 @@ def main() -> None:
         levels.append(x)
     # ---- Tensor-to-Point, heads, steering (modules applied with the network's parameters)
     t2p = jax.jit(lambda lv, p, o, m: [jax.vmap(lambda st, p, o, v, vs=vs: tensor_to_point(
-        [st], p, o, [vs], v, method=cfg.interpolation))(st, p, o, m)
-        for st, vs in zip(lv, cfg.level_voxel_sizes, strict=True)])
+        [st], p, o, [vs], v, method=enc.interpolation))(st, p, o, m)
+        for st, vs in zip(lv, enc.level_voxel_sizes, strict=True)])
     level_feats = record("tensor-to-point", t2p, levels, points, vg.origin, valid)
     irreps = [str(lv.irreps) for lv in levels]
-    head_kw = {} if cfg.head_hidden is None else {"hidden": tuple(cfg.head_hidden)}
-    head = HEADS[cfg.head]("+".join(irreps), len(objects), **head_kw)
+    head = HEADS[cfg.head.kind]("+".join(irreps), n_objects=len(objects), **cfg.head.module_kwargs())
     center = jnp.sum(points * valid[..., None], 1) / jnp.sum(valid, 1)[:, None]
-    rel = (points - center[:, None]) / cfg.scale
+    rel = (points - center[:, None]) / enc.scale
     hfn = jax.jit(lambda hp, f, r, o, m: head.apply({"params": hp}, f, r, o, m))
     record("head 1", hfn, params["head1"], jnp.concatenate(level_feats, -1), rel, obj_index, valid)
     if cfg.two_stage:
-        _, st_caps, dl_caps = cfg.capacities()
-        refine = None if cfg.steer_levels is None else [k in cfg.steer_levels for k in range(n)]
-        steering = FeatureSteering(irreps, cfg.level_voxel_sizes, cfg.level_shapes, st_caps, dl_caps, refine,
-                                   cfg.dropout, cfg.dataflow, cfg.bn_momentum, cfg.interpolation)
+        st_caps, dl_caps = cfg.steering.caps(enc, enc.level_shapes)
+        steering = FeatureSteering(
+            irreps, voxel_sizes=cfg.steer_voxel_sizes, grid_shapes=enc.level_shapes, capacities=st_caps,
+            dilate_capacities=dl_caps, refine=cfg.steering.refine_mask(n), dropout=enc.dropout,
+            dataflow=enc.dataflow, momentum=enc.bn_momentum, interpolation=enc.interpolation)
         out = jax.jit(lambda v, *a: net.apply(v, *a, train=False))(variables, *inputs)
         sv = {"params": params["steering"], "batch_stats": variables["batch_stats"]["steering"]}
         sfn = jax.jit(lambda v, lf, p, m, R_, t_: steering.apply(v, lf, p, m, R_, t_, train=False))
         q, f2, _, _ = record("feature steering", sfn, sv, level_feats, points, valid, out["R1"], out["t1"])
         cq = jnp.sum(q * valid[..., None], 1) / jnp.sum(valid, 1)[:, None]
-        record("head 2", hfn, params["head2"], f2, (q - cq[:, None]) / cfg.scale, obj_index, valid)
+        record("head 2", hfn, params["head2"], f2, (q - cq[:, None]) / enc.scale, obj_index, valid)
     # ---- wholes
     whole = res["whole"]
     fwd = jax.jit(lambda v, *a: net.apply(v, *a, train=False)["R"])

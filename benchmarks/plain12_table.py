@@ -109,7 +109,8 @@ def run_config(variant: str, mode: dict, data: str, steps: int, batch: int):
               checkpoint_every=steps, eval_every=0)
     return InstanceRunConfig.from_dict({
         "dataset": data, "objects": mode["synth"]["objects"], "val_fraction": 0.0,
-        "model": dict(mode["model"], variant=variant, two_stage=False, head="mlp", bn_momentum=0.9),
+        "model": {"encoder": dict(mode["model"], variant=variant, bn_momentum=0.9),
+                  "head": {"kind": "mlp"}, "steering": None},
         "train": tr})
 
 

@@ -311,9 +311,9 @@ Synthetic RGB-D frames of one object in the BOP layout -> segmented clouds -> a 
 pose network trained for a few dozen steps -> predicted vs true pose in 3D.
 
 **This is a demonstration of the API, not of accuracy**: a tiny backbone, 128-point clouds and
-60 steps on a CPU in about a minute. The loss goes down, but the poses are far from the
-paper's. `ssconv-jax demo` (about 15 minutes on 2 cores) trains the real configuration and
-reaches ~81 % ADD(-S) on held-out frames; see the README."""),
+30 steps on a CPU in well under a minute. The loss goes down, but the poses are far from the
+paper's. `ssconv-jax demo` (about 15 minutes on 2 cores) trains the real configuration; the
+README gives its measured accuracy on held-out frames."""),
     ("code", """%matplotlib inline
 import tempfile
 import time
@@ -326,7 +326,6 @@ import numpy as np
 from ssconv_jax.data.batching import collate, make_example
 from ssconv_jax.data.synth.bop_scenes import generate_bop_dataset
 from ssconv_jax.models.backbones import BackboneSpec
-from ssconv_jax.pipelines.instance_task import make_predictor
 from ssconv_jax.pipelines.instance_run import (
     InstanceRunConfig,
     evaluate_instance,
@@ -334,6 +333,7 @@ from ssconv_jax.pipelines.instance_run import (
     load_split,
     train_instance,
 )
+from ssconv_jax.pipelines.instance_task import make_predictor
 from ssconv_jax.training.run_files import read_log
 
 warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm without ipywidgets
@@ -366,7 +366,7 @@ run = InstanceRunConfig.from_dict({
                           "grid": 16, "n_points": 128, "bn_momentum": 0.9, "dropout": 0.0},
               "head": {"kind": "mlp", "hidden": [32]},
               "steering": None},  # one stage
-    "train": {"steps": 60, "batch_size": 8, "lr": 0.01, "log_every": 5, "checkpoint_every": 60},
+    "train": {"steps": 30, "batch_size": 8, "lr": 0.01, "log_every": 5, "checkpoint_every": 30},
     "n_model_points": 64, "val_fraction": 0.0,
 })
 t = time.time()

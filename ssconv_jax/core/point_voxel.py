@@ -26,8 +26,8 @@ from ssconv_jax.core.checks import as_irreps
 from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys
 from ssconv_jax.core.sparse import SparseTensor
 
-__all__ = ["INTERPOLATIONS", "RGB_MEAN", "VoxelGrid", "lookup_sites", "nearest3_interpolate", "point_features",
-           "tensor_to_point", "trilinear_interpolate", "voxelize"]
+__all__ = ["INTERPOLATIONS", "RGB_MEAN", "VoxelGrid", "lookup_sites", "nearest3_interpolate",
+           "point_features", "tensor_to_point", "trilinear_interpolate", "voxelize"]
 
 RGB_MEAN = (0.485, 0.456, 0.406)
 

@@ -19,10 +19,10 @@ from ssconv_jax.models.encoder import EncodedCloud, PointEncoder, centroid
 from ssconv_jax.models.heads import HEADS, EquivariantPoseHead, MLPPoseHead, pose_from_votes
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.models.ssconv_net import SSConvNet
-from ssconv_jax.models.steering import FeatureSteering, steer
+from ssconv_jax.models.steering import FeatureSteering, steer, steering_of
 
 __all__ = ["BACKBONES", "Backbone", "BackboneSpec", "CategoryPoseConfig", "CategoryPoseNet",
            "EncodedCloud", "EncoderConfig", "EquivariantPoseHead", "FeatureSteering", "HEADS",
            "HeadConfig", "InstancePoseConfig", "InstancePoseNet", "MLPPoseHead", "PointEncoder",
            "SSConvNet", "SteeringConfig", "VARIANTS", "backbone_spec", "centroid", "make_backbone",
-           "pose_from_votes", "steer", "tracking_config"]
+           "pose_from_votes", "steer", "steering_of", "tracking_config"]

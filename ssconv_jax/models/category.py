@@ -33,7 +33,7 @@ from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.models.configs import CategoryPoseConfig
 from ssconv_jax.models.encoder import PointEncoder, centroid
 from ssconv_jax.models.heads import HEADS, pose_from_votes
-from ssconv_jax.models.steering import FeatureSteering
+from ssconv_jax.models.steering import steering_of
 
 __all__ = ["CategoryPoseNet"]
 
@@ -78,13 +78,7 @@ class CategoryPoseNet(nn.Module):
         overflow, dropped = enc.overflow, enc.n_dropped
         R, t, s, nocs = R1, t1, s1, nocs1
         if cfg.steering is not None:
-            steer_caps, dilate_caps = cfg.steering.caps(enc_cfg, enc_cfg.level_shapes)
-            steering = FeatureSteering(
-                enc.level_irreps, voxel_sizes=cfg.steer_voxel_sizes, grid_shapes=enc_cfg.level_shapes,
-                capacities=steer_caps, dilate_capacities=dilate_caps,
-                refine=cfg.steering.refine_mask(enc_cfg.n_levels), dropout=enc_cfg.dropout,
-                dataflow=enc_cfg.dataflow, momentum=enc_cfg.bn_momentum,
-                interpolation=enc_cfg.interpolation, name="steering")
+            steering = steering_of(cfg, enc.level_irreps, name="steering")
             head2 = head_cls(enc.irreps, n_objects=n_cls, n_scalars=_N_SCALARS, name="head2",
                              **head_kw)
             passes = (cfg.steering.n_iter if not train else 1) if n_iter is None else int(n_iter)

@@ -22,7 +22,7 @@ from ssconv_jax.core.rotations import compose_poses
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.encoder import PointEncoder, centroid
 from ssconv_jax.models.heads import HEADS, pose_from_votes
-from ssconv_jax.models.steering import FeatureSteering
+from ssconv_jax.models.steering import steering_of
 
 __all__ = ["InstancePoseNet"]
 
@@ -56,13 +56,7 @@ class InstancePoseNet(nn.Module):
         overflow, dropped = enc.overflow, enc.n_dropped
         R, t = R1, t1
         if cfg.steering is not None:
-            steer_caps, dilate_caps = cfg.steering.caps(enc_cfg, enc_cfg.level_shapes)
-            steering = FeatureSteering(
-                enc.level_irreps, voxel_sizes=cfg.steer_voxel_sizes, grid_shapes=enc_cfg.level_shapes,
-                capacities=steer_caps, dilate_capacities=dilate_caps,
-                refine=cfg.steering.refine_mask(enc_cfg.n_levels), dropout=enc_cfg.dropout,
-                dataflow=enc_cfg.dataflow, momentum=enc_cfg.bn_momentum,
-                interpolation=enc_cfg.interpolation, name="steering")
+            steering = steering_of(cfg, enc.level_irreps, name="steering")
             head2 = head_cls(enc.irreps, n_objects=n_obj, name="head2", **head_kw)
             passes = (cfg.steering.n_iter if not train else 1) if n_iter is None else int(n_iter)
             for _ in range(passes):

@@ -23,7 +23,7 @@ from ssconv_jax.core.point_voxel import INTERPOLATIONS, voxelize
 from ssconv_jax.core.rotations import rotate_features
 from ssconv_jax.nn.block import SSConvBlock
 
-__all__ = ["FeatureSteering", "steer"]
+__all__ = ["FeatureSteering", "steer", "steering_of"]
 
 
 def steer(points, features, irreps, R, t):
@@ -91,3 +91,17 @@ class FeatureSteering(nn.Module):
             overflow = overflow | x.overflow | vg.st.overflow
             dropped = dropped + vg.n_dropped
         return q, jnp.concatenate(outs, -1), overflow, dropped
+
+
+def steering_of(config, level_irreps, name: str | None = None) -> FeatureSteering:
+    """The FeatureSteering stage of a pose network's config (InstancePoseConfig or
+    CategoryPoseConfig with ``steering`` set): one re-voxelised grid per encoder level, of the
+    encoder's level shapes at ``config.steer_voxel_sizes``, with the steering part's capacities
+    and refined levels and the encoder's dropout, dataflow, momentum and interpolation."""
+    enc, st = config.encoder, config.steering
+    caps, dilate = st.caps(enc, enc.level_shapes)
+    return FeatureSteering(level_irreps, voxel_sizes=config.steer_voxel_sizes,
+                           grid_shapes=enc.level_shapes, capacities=caps, dilate_capacities=dilate,
+                           refine=st.refine_mask(enc.n_levels), dropout=enc.dropout,
+                           dataflow=enc.dataflow, momentum=enc.bn_momentum,
+                           interpolation=enc.interpolation, name=name)

@@ -14,7 +14,8 @@ from ssconv_jax.pipelines.scaffold import StepBatches
 TINY = "{name: tiny_l1, stages: [[[2, 2]], [[2, 2]]]}"
 TINY_SETS = [arg for item in (
     f"model.encoder.backbone={TINY}", "model.steering=null", "model.encoder.n_points=32",
-    "model.encoder.grid=16", "model.encoder.voxel_size=0.02", "model.head.kind=mlp", "model.head.hidden=[8]", "n_model_points=16",
+    "model.encoder.grid=16", "model.encoder.voxel_size=0.02", "model.head.kind=mlp", "model.head.hidden=[8]",
+    "n_model_points=16",
     "val_fraction=0.0", "train.batch_size=2", "train.log_every=1", "train.checkpoint_every=100000",
 ) for arg in ("--set", item)]
 

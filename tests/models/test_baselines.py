@@ -135,7 +135,7 @@ def test_parameter_counts():
 
 
 def test_variant_in_the_pose_network():
-    cfg = tiny_config(variant="st", two_stage=False, head="mlp", head_hidden=(8,))
+    cfg = tiny_config(variant="st", two_stage=False, head="mlp", head_hidden=(8,), grid=8, voxel_size=0.04)
     net = InstancePoseNet(cfg)
     args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
     v = net.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, *args, train=False)

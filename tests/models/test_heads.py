@@ -50,13 +50,13 @@ def test_pose_rotates_with_the_votes():
 def test_equivariant_head_jacobian_per_input_type():
     """Which l-blocks of the features reach the votes at initialisation (reported: today's
     e3nn.flax.Linear head connects equal irreps only, so l = 2 / 3 blocks are cut off)."""
-    irreps = e3nn.Irreps("4x0e + 4x1o + 4x2e + 4x3o")
+    irreps = e3nn.Irreps("1x0e + 1x1o + 1x2e + 1x3o")
     head = EquivariantPoseHead(irreps, n_objects=1)
-    f = jax.random.normal(jax.random.PRNGKey(0), (1, 5, irreps.dim))
-    rel = jax.random.normal(jax.random.PRNGKey(1), (1, 5, 3))
+    f = jax.random.normal(jax.random.PRNGKey(0), (1, 3, irreps.dim))
+    rel = jax.random.normal(jax.random.PRNGKey(1), (1, 3, 3))
     idx = jnp.zeros((1,), jnp.int32)
     v = head.init(jax.random.PRNGKey(2), f, rel, idx)
-    J = jax.jacobian(lambda x: head.apply(v, x, rel, idx))(f)  # (1, 5, 3, 3, 1, 5, dim)
+    J = jax.jacobian(lambda x: head.apply(v, x, rel, idx))(f)  # (1, 3, 3, 3, 1, 3, dim)
     reach = {}
     for (_, ir), sl in zip(irreps, irreps.slices(), strict=True):
         reach[ir.l] = float(jnp.abs(J[..., sl]).max())

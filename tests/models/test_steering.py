@@ -10,12 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.equivariance import grid_rotations
+from ssconv_jax.models.backbones import BackboneSpec
 from ssconv_jax.models.configs import EncoderConfig
 from ssconv_jax.models.encoder import PointEncoder
 from ssconv_jax.models.steering import FeatureSteering, steer
-from tests.pose_helpers import TINY_SPEC, surface_cloud
+from tests.pose_helpers import surface_cloud
 
-ENC = EncoderConfig(backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=96, dropout=0.0)
+# two levels (one pool), every l <= 3: the smallest network that steers every feature type
+SPEC = BackboneSpec("steer2", (((1, 1, 1, 1),), ((1, 1, 1, 1),)))
+N = 48
+ENC = EncoderConfig(backbone=SPEC, voxel_size=0.02, grid=16, n_points=N, dropout=0.0)
 
 
 class _SteerProbe(nn.Module):
@@ -26,8 +30,8 @@ class _SteerProbe(nn.Module):
         valid = jnp.ones(points.shape[:2], bool)
         enc = PointEncoder(ENC, name="encoder")(points, rgb, valid, train=False)
         steering = FeatureSteering(enc.level_irreps, voxel_sizes=ENC.level_voxel_sizes,
-                                   grid_shapes=ENC.level_shapes, capacities=[96] * 3,
-                                   dilate_capacities=[400, 216, 64], dropout=0.0, name="steering")
+                                   grid_shapes=ENC.level_shapes, capacities=[N] * 2,
+                                   dilate_capacities=[400, 216], dropout=0.0, name="steering")
         return steering(enc.level_features, points, valid, R, t, train=False)[1]
 
 
@@ -52,9 +56,9 @@ def test_steer_rotates_points_and_features_into_the_pose_frame():
 
 
 def test_steering_a_posed_input_gives_the_features_of_the_input():
-    pts, rgb = surface_cloud(5, center=(0.0, 0.0, 0.0))
+    pts, rgb = surface_cloud(5, n=N, center=(0.0, 0.0, 0.0))
     rots = jnp.asarray(grid_rotations(), jnp.float32)  # (24, 3, 3), the identity first
-    cont = e3nn.rand_matrix(jax.random.PRNGKey(1), (4,))
+    cont = e3nn.rand_matrix(jax.random.PRNGKey(1), (2,))
     wrong_pose = jnp.asarray(grid_rotations()[3], jnp.float32)
     Qs = jnp.concatenate([rots, cont, wrong_pose[None]])  # one batch: one compile, one run
     t = jnp.asarray([0.25, -0.125, 0.75])  # exactly representable offsets
@@ -69,8 +73,8 @@ def test_steering_a_posed_input_gives_the_features_of_the_input():
     grid_err = np.abs(out[1:24] - base).max()
     assert grid_err < 1e-4 * max(1.0, np.abs(base).max()), grid_err
     # continuous rotations: approximate (the voxel grid is not rotation invariant); reported
-    errs = [np.linalg.norm(o - base) / np.linalg.norm(base) for o in out[24:28]]
-    print(f"steering, continuous rotations: relative error {np.mean(errs):.3f} (mean of 4)")
+    errs = [np.linalg.norm(o - base) / np.linalg.norm(base) for o in out[24:26]]
+    print(f"steering, continuous rotations: relative error {np.mean(errs):.3f} (mean of 2)")
     assert np.mean(errs) < 1.0  # same order as the features, not garbage
     # and the check is sensitive: steering with the wrong pose breaks the equality
     assert np.abs(out[-1] - base).max() > 1e-2

@@ -76,7 +76,8 @@ def test_eval_apply_compiles_once_per_bucket_and_config(two_stage):
     assert run._cache_size() - before <= 1 and run._cache_size() >= 1
     assert eval_apply(cfg) is run  # one jitted apply per config
     # a different static capacity is a different network: its apply compiles on its own
-    other_cfg = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, level_capacities=(96, 64, 48)))
+    enc = dataclasses.replace(cfg.encoder, level_capacities=(96, 64, 48))
+    other_cfg = dataclasses.replace(cfg, encoder=enc)
     other = eval_apply(other_cfg)
     assert other is not run
     other(variables, *[b0[k] for k in MODEL_KEYS])

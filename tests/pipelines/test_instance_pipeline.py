@@ -19,11 +19,10 @@ from ssconv_jax.pipelines.run_config import apply_overrides
 from ssconv_jax.pipelines.scaffold import augment
 from ssconv_jax.training.checkpoints import restore_checkpoint
 from tests.foreign_bop import write_cube_bop_dataset
-from tests.pose_helpers import TINY_SPEC
 
 TINY_RUN = {
-    "model": {"encoder": {"backbone": {"name": "tiny",
-                                       "stages": [list(map(list, s)) for s in TINY_SPEC.stages]},
+    # two stages (Feature-Steering on level 0) on the cheapest backbone: l <= 1, two levels
+    "model": {"encoder": {"backbone": {"name": "tiny_l1", "stages": [[[2, 2]], [[2, 2]]]},
                           "voxel_size": 0.01, "grid": 16, "n_points": 64},
               "head": {"hidden": ["8x0e + 4x1o"]}, "steering": {"levels": [0]}},
     "train": {"steps": 4, "batch_size": 2, "log_every": 1, "checkpoint_every": 2, "seed": 3},

@@ -55,8 +55,8 @@ def test_equivariant_head_jacobian_per_input_type():
     f = jax.random.normal(jax.random.PRNGKey(0), (1, 3, irreps.dim))
     rel = jax.random.normal(jax.random.PRNGKey(1), (1, 3, 3))
     idx = jnp.zeros((1,), jnp.int32)
-    v = head.init(jax.random.PRNGKey(2), f, rel, idx)
-    J = jax.jacobian(lambda x: head.apply(v, x, rel, idx))(f)  # (1, 3, 3, 3, 1, 3, dim)
+    v = jax.jit(head.init)(jax.random.PRNGKey(2), f, rel, idx)
+    J = jax.jit(jax.jacobian(lambda x: head.apply(v, x, rel, idx)))(f)  # (1, 3, 3, 3, 1, 3, dim)
     reach = {}
     for (_, ir), sl in zip(irreps, irreps.slices(), strict=True):
         reach[ir.l] = float(jnp.abs(J[..., sl]).max())

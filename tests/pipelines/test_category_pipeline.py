@@ -28,7 +28,8 @@ from ssconv_jax.pipelines.tracking_task import (
     tracking_example,
 )
 
-TINY = "{name: tiny, stages: [[[1, 1, 1, 1]], [[1, 1, 1, 1]], [[2, 2, 2, 2]]]}"
+# the pipelines are under test, not the network: the cheapest backbone (l <= 1, two levels)
+TINY = "{name: tiny_l1, stages: [[[2, 2]], [[2, 2]]]}"
 
 
 def _rot(seed):

@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from ssconv_jax.models.backbones import BackboneSpec
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.instance_task import MODEL_KEYS, eval_apply, instance_task
 from ssconv_jax.training.config import TrainConfig
@@ -32,9 +33,14 @@ def _batch(seed: int, size: int = 2) -> dict:
             "symmetric": np.zeros(size, bool), "valid": np.ones(size, bool)}
 
 
+# the compile counter is under test, not the network: the cheapest backbone (l <= 1, two levels)
+L1_SPEC = BackboneSpec("tiny_l1", (((2, 2),), ((2, 2),)))
+
+
 @functools.lru_cache(maxsize=None)
 def _config(two_stage: bool):
-    return tiny_config(head="mlp", head_hidden=(16,), level_capacities=(96, 64, 32), two_stage=two_stage)
+    return tiny_config(backbone=L1_SPEC, head="mlp", head_hidden=(16,), level_capacities=(96, 64),
+                       two_stage=two_stage)
 
 
 # the two-stage step compiles ~4x longer (Feature-Steering): --runslow
@@ -76,7 +82,7 @@ def test_eval_apply_compiles_once_per_bucket_and_config(two_stage):
     assert run._cache_size() - before <= 1 and run._cache_size() >= 1
     assert eval_apply(cfg) is run  # one jitted apply per config
     # a different static capacity is a different network: its apply compiles on its own
-    enc = dataclasses.replace(cfg.encoder, level_capacities=(96, 64, 48))
+    enc = dataclasses.replace(cfg.encoder, level_capacities=(96, 48))
     other_cfg = dataclasses.replace(cfg, encoder=enc)
     other = eval_apply(other_cfg)
     assert other is not run

@@ -21,11 +21,18 @@ labelled by the updated count (1 ... ``steps``). The files of ``out_dir`` are de
 
 Ctrl-C (KeyboardInterrupt) during the loop checkpoints the last completed step and raises
 :class:`TrainingInterrupted`; calling ``train`` again with the same arguments resumes there.
+In the main thread the first Ctrl-C (SIGINT) only asks the loop to stop: the step in flight —
+most of a step's time is spent inside XLA, where an exception would lose the donated state —
+finishes, is logged and checkpointed, then TrainingInterrupted is raised. A second Ctrl-C
+interrupts at once (the previous checkpoint is then the resume point).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -76,6 +83,29 @@ class TrainingInterrupted(KeyboardInterrupt):
         self.step = step
         self.checkpoint_dir = checkpoint_dir
         self.state = state
+
+
+@contextlib.contextmanager
+def _deferred_sigint():
+    """While the loop runs: the first SIGINT sets ``flag["stop"]`` (the loop stops after the step
+    in flight), a second raises KeyboardInterrupt at once. Only in the main thread and only over
+    Python's default handler (a host that installed its own, e.g. a notebook kernel, keeps it)."""
+    flag = {"stop": False}
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield flag
+        return
+
+    def handler(signum, frame):
+        if flag["stop"]:
+            raise KeyboardInterrupt
+        flag["stop"] = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _due(step: int, every: int, last: int) -> bool:
@@ -167,7 +197,9 @@ class _Run:
         last_loss, last_eval, steps_done = None, None, 0
         window: dict[str, list[float]] = {}
         window_time, window_steps = 0.0, 0
+        stack = contextlib.ExitStack()
         try:
+            sigint = stack.enter_context(_deferred_sigint())
             state = rec.open(state, self.resume, self.meta)
             self.opened = True
             start = int(state.step)
@@ -219,6 +251,8 @@ class _Run:
                     rec.save(state)
                 if self.callback is not None:
                     self.callback(step, metrics)
+                if interrupt is None and sigint["stop"]:  # Ctrl-C during the step: it is saved now
+                    interrupt = KeyboardInterrupt()
                 if interrupt is not None:
                     raise interrupt
             if self.stop_after is not None:
@@ -226,6 +260,7 @@ class _Run:
         except KeyboardInterrupt as e:
             raise self._interrupted(state) from e
         finally:
+            stack.close()  # Python's SIGINT handler is back
             if bar is not None:
                 bar.close()
             rec.close()

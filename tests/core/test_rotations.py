@@ -58,12 +58,13 @@ def test_geodesic_distance_and_jitter_bounds():
 def test_rotate_features_agrees_with_d_from_matrix_and_round_trips():
     irreps = e3nn.Irreps("2x0e + 1x1o + 2x2e + 1x3o")
     f = jax.random.normal(jax.random.PRNGKey(3), (5, 7, irreps.dim))
-    D = jax.vmap(irreps.D_from_matrix)(Q)  # (5, dim, dim) block diagonal
+    D = jax.jit(jax.vmap(irreps.D_from_matrix))(Q)  # (5, dim, dim) block diagonal
     want = jnp.einsum("bij,bnj->bni", D, f)
-    got = rotate_features(f, irreps, Q[:, None])
+    rotate = jax.jit(rotate_features, static_argnames=("irreps", "inverse"))  # eager e3nn is slow
+    got = rotate(f, irreps, Q[:, None])
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
-    back = rotate_features(got, irreps, Q[:, None], inverse=True)
+    back = rotate(got, irreps, Q[:, None], inverse=True)
     np.testing.assert_allclose(np.asarray(back), np.asarray(f), atol=1e-5)
     # l = 1 is (x, y, z): D^1(R) = R
-    vec = rotate_features(f[..., 2:5], "1x1o", Q[:, None])
+    vec = rotate(f[..., 2:5], "1x1o", Q[:, None])
     np.testing.assert_allclose(np.asarray(vec), np.einsum("bij,bnj->bni", Q, f[..., 2:5]), atol=1e-5)

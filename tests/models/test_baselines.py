@@ -27,7 +27,7 @@ CAPS = (40, 40, 40)
 ROTS = grid_rotations()[[0, 5, 11, 17]]
 
 
-def _cloud(seed, n=34, grid=12):
+def _cloud(seed, n=34, grid=8):
     r = np.random.default_rng(seed)
     c = np.unique(r.integers(1, grid - 1, (n + 20, 3)), axis=0)[:n]
     return SparseTensor.from_coords(c, r.normal(size=(len(c), 4)).astype(np.float32), (grid,) * 3,
@@ -43,7 +43,7 @@ def _batch():
 def _net(variant, masked=False):
     """(variables, jitted train-mode apply -> levels) of a variant on the tiny residual spec."""
     m = make_backbone(variant, SPEC, CAPS, dropout=0.0, masked=masked, dataflow="table")
-    variables = m.init(jax.random.PRNGKey(0), _batch(), train=False)
+    variables = jax.jit(lambda k, b: m.init(k, b, train=False))(jax.random.PRNGKey(0), _batch())
 
     @jax.jit
     def apply(v, st):
@@ -138,8 +138,8 @@ def test_variant_in_the_pose_network():
     cfg = tiny_config(variant="st", two_stage=False, head="mlp", head_hidden=(8,), grid=8, voxel_size=0.04)
     net = InstancePoseNet(cfg)
     args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
-    v = net.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, *args, train=False)
-    out = net.apply(v, *args, train=False)
+    v = jax.jit(lambda k: net.init({"params": k, "dropout": k}, *args, train=False))(jax.random.PRNGKey(0))
+    out = jax.jit(lambda v: net.apply(v, *args, train=False))(v)  # jitted: eager dense convs are slow
     assert out["R"].shape == (2, 3, 3) and np.all(np.isfinite(out["t"]))
     with pytest.raises(ValueError, match="encoder.variant 'sp': only one stage"):
         InstancePoseConfig.from_dict({"encoder": {"variant": "sp"}})

@@ -1,6 +1,9 @@
 """The generic training loop (ssconv_jax/training/loop.py) on the tiny regression task: files,
 single compilation, resume after a stop, a Ctrl-C or a crash, non-finite losses."""
 
+import dataclasses
+import signal
+
 import jax
 import numpy as np
 import pytest
@@ -194,3 +197,34 @@ def test_non_finite_loss_raises_naming_the_step(tmp_path):
     assert int(good.step) == 3
     assert all(np.isfinite(x).all() for x in jax.tree.leaves(host(good.params)))
     assert latest_step(tmp_path) == 2  # nothing saved at or after the bad step
+
+
+def test_ctrl_c_inside_the_device_step_finishes_and_saves_that_step(tmp_path, full_run):
+    """SIGINT delivered while step 5 runs inside XLA (a host callback of the loss raises it):
+    the step in flight completes, is checkpointed, and TrainingInterrupted names it; the resumed
+    run equals the uninterrupted one. (Raised as an exception there, it would lose the donated
+    state.)"""
+    calls = []
+
+    def sigint_at_step_5(step):
+        calls.append(int(step))
+        if int(step) == 5 and calls.count(5) == 1:
+            signal.raise_signal(signal.SIGINT)
+
+    def loss(params, batch_stats, batch, rng, train):
+        jax.debug.callback(sigint_at_step_5, batch["step"])
+        return TASK.loss(params, batch_stats, batch, rng, train)
+
+    task = dataclasses.replace(TASK, loss=loss)
+    cfg = config(tmp_path)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a plain process
+    try:
+        with pytest.raises(TrainingInterrupted, match=r"^checkpoint at step 6 saved") as info:
+            train(task, cfg, lambda s: {**batch_fn(s), "step": np.int32(s)})
+        assert latest_step(tmp_path) == 6 and info.value.step == 6
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        resumed, summary = train(task, cfg, lambda s: {**batch_fn(s), "step": np.int32(s)})
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert summary["steps_this_call"] == 6
+    assert_trees_equal(host(resumed.params), host(full_run[0].params))

@@ -1,4 +1,26 @@
+import os
+import shutil
+import tempfile
+
 import pytest
+
+# One persistent XLA compilation cache per test run, shared by the xdist workers and by the
+# subprocesses the tests start (CLI runs, notebooks, the docs guide): a test suite compiles the
+# same tiny networks many times (an interrupted run and its resume, the same config in several
+# tests), and a hit skips the compilation, which dominates at these shapes. The cache is keyed by
+# the computation itself, so a hit runs the identical executable. Set before jax is imported;
+# the process that made the folder removes it at the end.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="ssconv_jax_test_xla_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_addoption(parser):

@@ -6,6 +6,9 @@ import yaml
 from ssconv_jax.cli import main
 from ssconv_jax.pipelines.registry import TASKS, get_task
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("cli_runs")
+
 
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_default_config_round_trips(task, tmp_path, capsys):

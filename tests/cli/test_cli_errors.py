@@ -11,6 +11,9 @@ import ssconv_jax.cli.tasks as tasks
 from ssconv_jax.cli import main
 from tests.cli.cli_helpers import INTERRUPT_STEP, TINY_SETS
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("cli_runs")
+
 
 def one_error_line(capsys, *culprits, prefix="error: "):
     err = capsys.readouterr().err

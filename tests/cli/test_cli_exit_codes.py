@@ -3,6 +3,7 @@
 import argparse
 from pathlib import Path
 
+import pytest
 import yaml
 
 from ssconv_jax.cli.errors import EXIT_INTERRUPTED, EXIT_USAGE, UsageError, exit_code, one_line
@@ -10,6 +11,9 @@ from ssconv_jax.common.config import ConfigError
 from ssconv_jax.core.checks import CapacityOverflowError
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.training.loop import TrainingInterrupted
+
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("cli_runs")
 
 
 def test_user_errors_exit_2():

@@ -15,6 +15,9 @@ from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.pipelines.driver import DemoConfig, Report
 from tests.cli.cli_helpers import STEPS, logged_steps
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("cli_runs")
+
 
 # ----------------------------------------------------------------------------- a toy task
 @dataclass

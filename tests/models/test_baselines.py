@@ -21,6 +21,9 @@ from ssconv_jax.models.configs import CategoryPoseConfig, InstancePoseConfig, tr
 from ssconv_jax.models.instance import InstancePoseNet
 from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, nested, surface_cloud, tiny_config
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("baselines")
+
 SPEC = BackboneSpec("tiny2", (((1, 1, 1, 1),), ((1, 1, 1, 1), (1, 1, 1, 1)), ((2, 2, 2, 2),)),
                     residual=True)
 CAPS = (40, 40, 40)

@@ -14,6 +14,9 @@ from ssconv_jax.models.category import CategoryPoseNet
 from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
 from tests.pose_helpers import N_POINTS, TINY_SPEC, batch_of, nested, surface_cloud
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("category_net")
+
 
 def _config(**kw):
     base = dict(object_ids=(1, 6), backbone=TINY_SPEC, voxel_size=0.02, grid=16, n_points=N_POINTS,

@@ -7,6 +7,9 @@ from ssconv_jax.core.equivariance import grid_rotations
 from ssconv_jax.models.configs import InstancePoseConfig
 from tests.pose_helpers import batch_of, surface_cloud, tiny_config, tiny_net
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("instance_net")
+
 ROTS = grid_rotations()
 
 

@@ -10,6 +10,9 @@ import ssconv_jax as sj
 from ssconv_jax.models import SSConvNet
 from ssconv_jax.nn import AvgPool, FieldDropout, SSConvBlock, SteerableBatchNorm
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("nn_net")
+
 L3 = sj.steerable_irreps((2, 1, 1, 1))  # l up to 3
 G = 8  # even grid: 2^3 pooling is exact under grid rotations
 CAPACITY = 96

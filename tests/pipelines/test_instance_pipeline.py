@@ -20,6 +20,9 @@ from ssconv_jax.pipelines.scaffold import augment
 from ssconv_jax.training.checkpoints import restore_checkpoint
 from tests.foreign_bop import write_cube_bop_dataset
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("instance_runs")
+
 TINY_RUN = {
     # two stages (Feature-Steering on level 0) on the cheapest backbone: l <= 1, two levels
     "model": {"encoder": {"backbone": {"name": "tiny_l1", "stages": [[[2, 2]], [[2, 2]]]},

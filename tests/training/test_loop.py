@@ -14,6 +14,9 @@ from ssconv_jax.training.run_files import load_run_config, read_log
 from ssconv_jax.training.state import TrainState
 from tests.training.tiny_regression import TASK, assert_trees_equal, batch_fn, config, evaluate, host
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("loop_runs")
+
 
 def test_train_end_to_end_files_and_single_compile(tmp_path):
     cfg = config(tmp_path, steps=40, log_every=5, checkpoint_every=10, eval_every=10, lr=0.02)

@@ -32,6 +32,9 @@ from tests.pose_helpers import N_POINTS, surface_cloud, tiny_config
 from tests.training.tiny_regression import TASK
 from tests.training.tiny_regression import batch_fn as regression_batches
 
+# its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
+pytestmark = pytest.mark.xdist_group("parallel")
+
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
 BATCH = 4

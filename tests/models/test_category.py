@@ -83,6 +83,7 @@ def test_equivariant_head_pose_rotates_and_size_nocs_are_invariant():
     assert err["nocs1"] < 1e-4 and err["nocs"] < 1e-4, err
 
 
+@pytest.mark.slow  # the control of the pose-level check is tests/models/test_instance.py's twin
 def test_mlp_head_is_not_equivariant():
     _, err = _rotated_outputs("mlp")
     assert err["R1"] > 1e-2 and err["nocs1"] > 1e-3, err

@@ -67,7 +67,7 @@ def test_steering_a_posed_input_gives_the_features_of_the_input():
     rgb_b = jnp.broadcast_to(jnp.asarray(rgb), posed.shape)
     ts = jnp.broadcast_to(t, (len(Qs), 3))
     probe = _SteerProbe()
-    variables = probe.init(jax.random.PRNGKey(0), posed[:1], rgb_b[:1], R_used[:1], ts[:1])
+    variables = jax.jit(probe.init)(jax.random.PRNGKey(0), posed[:1], rgb_b[:1], R_used[:1], ts[:1])
     out = np.asarray(jax.jit(probe.apply)(variables, posed, rgb_b, R_used, ts))
     base = out[0]
     grid_err = np.abs(out[1:24] - base).max()

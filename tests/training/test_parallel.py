@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from ssconv_jax.models.backbones import BackboneSpec
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
 from ssconv_jax.pipelines.instance_task import instance_task
@@ -62,8 +63,11 @@ def batch_fn(step: int) -> dict:
 
 
 def _instance_task():
-    """The tiny one-stage instance net (batch norm, dropout, vote loss) as a task."""
-    net = InstancePoseNet(tiny_config(head="equivariant", bn_momentum=0.9, two_stage=False))
+    """The tiny one-stage instance net (batch norm, dropout, vote loss) as a task; data
+    parallelism is under test, not the network: the cheapest backbone (l <= 1, two levels)."""
+    spec = BackboneSpec("tiny_l1", (((2, 2),), ((2, 2),)))
+    net = InstancePoseNet(tiny_config(backbone=spec, head="equivariant", bn_momentum=0.9,
+                                      two_stage=False))
     return instance_task(net, vote_weight=1.0)
 
 

@@ -95,27 +95,23 @@ def apply_overrides(config, overrides):
     return type(config).from_dict(d)
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+def _differing(a, b, prefix: str = ""):
+    """(dotted key, a's value, b's value) where two nested dicts differ; descends only where
+    both sides are dicts, so a value that changed kind (a backbone name -> a spec) is one entry."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            yield from _differing(a.get(k), b.get(k), f"{prefix}{k}.")
+    elif a != b:
+        yield prefix[:-1], a, b
 
 
 def config_differences(saved: dict, given: dict, allow_more_steps: bool = True) -> list[str]:
     """``["train.lr: saved 0.01, given 0.001", ...]``: the keys where two run-config dicts
     differ (``RUN_LOCAL_KEYS`` ignored). With ``allow_more_steps`` a larger ``train.steps`` is
     not a difference (it extends the run)."""
-    a, b = _flat(saved), _flat(given)
     out = []
-    for key in sorted(set(a) | set(b)):
+    for key, x, y in _differing(saved, given):
         if key in RUN_LOCAL_KEYS:
-            continue
-        x, y = a.get(key), b.get(key)
-        if x == y:
             continue
         if (allow_more_steps and key == "train.steps" and isinstance(x, int) and isinstance(y, int)
                 and y > x):

@@ -76,3 +76,8 @@ def test_config_differences():
                                         "train.lr: saved 0.01, given 0.001"]
     assert "train.steps: saved 1000, given 2000" in config_differences(a, b, allow_more_steps=False)
     assert config_differences(b, a)[-1] == "train.steps: saved 2000, given 1000"
+    # a value that changes kind (a backbone name -> an inline spec) is one difference
+    c = apply_overrides(InstanceRunConfig(), [
+        "model.encoder.backbone={name: x, stages: [[[2, 2]], [[2, 2]]]}"]).to_dict()
+    diffs = config_differences(a, c)
+    assert len(diffs) == 1 and diffs[0].startswith("model.encoder.backbone: saved 'plain12', given {")

@@ -40,12 +40,11 @@ from ssconv_jax.core.basis import DEFAULT_SIGMA, num_basis, steerable_kernel
 from ssconv_jax.core.conv import DEFAULT_DATAFLOW, sparse_conv
 from ssconv_jax.core.gate import gate, gate_irreps
 from ssconv_jax.core.pool import avg_pool
-from ssconv_jax.core.rulebook import conv_rulebook
 from ssconv_jax.core.sparse import SparseTensor
 from ssconv_jax.models.backbones import Backbone, BackboneSpec
+from ssconv_jax.models.ssconv_net import run_stages
 from ssconv_jax.nn.dropout import FieldDropout
 from ssconv_jax.nn.norm import SteerableBatchNorm
-from ssconv_jax.nn.pool import AvgPool
 
 __all__ = ["VARIANTS", "DenseBackbone", "SparsePlainBackbone", "dense_avg_pool", "dense_conv",
            "level_sites", "make_backbone", "plain_irreps", "read_back"]
@@ -278,21 +277,14 @@ class _SparsePlainNet(nn.Module):
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool) -> list[SparseTensor]:
-        levels, x, n = [], st, len(self.stages)
-        for s, stage in enumerate(self.stages):
-            pcap = None if self.pair_capacity is None else self.pair_capacity[s]
-            rb = conv_rulebook(x, 3, "submanifold", pair_capacity=pcap)
-            for b, irr in enumerate(stage):
-                y = _SparsePlainBlock(irr, dropout=self.dropout, momentum=self.momentum,
-                                      dataflow=self.dataflow, name=f"stage{s}_block{b}")(x, rb, train)
-                if self.residual and y.irreps == x.irreps:
-                    y = y.with_features(y.features + x.features)
-                x = y
-            if s < n - 1 or self.pool_last:
-                cap = None if self.level_capacities is None else self.level_capacities[s]
-                x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)
-            levels.append(x)
-        return levels
+        def block(s, b, irreps):
+            conv = _SparsePlainBlock(irreps, dropout=self.dropout, momentum=self.momentum,
+                                     dataflow=self.dataflow, name=f"stage{s}_block{b}")
+            return lambda x, rb: conv(x, rb, train)
+
+        return run_stages(st, self.stages, block, pool_last=self.pool_last,
+                          level_capacities=self.level_capacities, pair_capacity=self.pair_capacity,
+                          residual=self.residual)
 
 
 class SparsePlainBackbone(nn.Module):

@@ -13,6 +13,32 @@ from ssconv_jax.core.sparse import SparseTensor
 from ssconv_jax.nn.block import SSConvBlock
 from ssconv_jax.nn.pool import AvgPool
 
+__all__ = ["SSConvNet", "run_stages"]
+
+
+def run_stages(st: SparseTensor, stages, block, *, kernel_size: int = 3, pool_last: bool = True,
+               level_capacities=None, pair_capacity=None, residual: bool = False) -> list[SparseTensor]:
+    """The stage loop of the sparse networks (SS-Conv and the SP-Conv baseline); call it from a
+    compact method. Per stage: one submanifold rulebook (window ``kernel_size``, pair lists of
+    ``pair_capacity[s]``) shared by its blocks, ``block(s, b, irreps)(x, rulebook) -> y`` for
+    each block (``x + y`` where ``residual`` and the types agree), then an average pool named
+    ``pool{s}`` (row capacity ``level_capacities[s]``), except after the last stage unless
+    ``pool_last``. Returns the per-stage outputs (after their pool): the feature levels."""
+    levels, x, n = [], st, len(stages)
+    for s, stage in enumerate(stages):
+        pcap = None if pair_capacity is None else pair_capacity[s]
+        rb = conv_rulebook(x, kernel_size, "submanifold", pair_capacity=pcap)
+        for b, irreps in enumerate(stage):
+            y = block(s, b, irreps)(x, rb)
+            if residual and y.irreps == x.irreps:
+                y = y.with_features(y.features + x.features)
+            x = y
+        if s < n - 1 or pool_last:
+            cap = None if level_capacities is None else level_capacities[s]
+            x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)
+        levels.append(x)
+    return levels
+
 
 class SSConvNet(nn.Module):
     """A plain steerable network.
@@ -42,21 +68,12 @@ class SSConvNet(nn.Module):
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
-        levels = []
-        x = st
-        n = len(self.stages)
-        for s, stage in enumerate(self.stages):
-            pcap = None if self.pair_capacity is None else self.pair_capacity[s]
-            rb = conv_rulebook(x, self.kernel_size, "submanifold", pair_capacity=pcap)
-            for b, irreps in enumerate(stage):
-                y = SSConvBlock(irreps, kernel_size=self.kernel_size, dropout=self.dropout,
-                                parity=self.parity, dataflow=self.dataflow,
-                                momentum=self.momentum, name=f"stage{s}_block{b}")(x, rb, train=train)
-                if self.residual and y.irreps == x.irreps:
-                    y = y.with_features(y.features + x.features)
-                x = y
-            if s < n - 1 or self.pool_last:
-                cap = None if self.level_capacities is None else self.level_capacities[s]
-                x = AvgPool(out_capacity=cap, name=f"pool{s}")(x)
-            levels.append(x)
-        return levels
+        def block(s, b, irreps):
+            conv = SSConvBlock(irreps, kernel_size=self.kernel_size, dropout=self.dropout,
+                               parity=self.parity, dataflow=self.dataflow, momentum=self.momentum,
+                               name=f"stage{s}_block{b}")
+            return lambda x, rb: conv(x, rb, train=train)
+
+        return run_stages(st, self.stages, block, kernel_size=self.kernel_size,
+                          pool_last=self.pool_last, level_capacities=self.level_capacities,
+                          pair_capacity=self.pair_capacity, residual=self.residual)

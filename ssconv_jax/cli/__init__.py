@@ -19,7 +19,7 @@ import traceback
 
 from ssconv_jax import __version__
 from ssconv_jax.cli.config import add_config_parser
-from ssconv_jax.cli.errors import EXIT_INTERRUPTED, UsageError, exit_code, one_line
+from ssconv_jax.cli.errors import EXIT_INTERRUPTED, UsageError, exit_code, one_line, one_line_warnings
 from ssconv_jax.cli.selftest import add_selftest_parser
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
@@ -101,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
 
     0: done; 1: a check failed (selftest) or a bug (its exception propagates); 2: a user error
     (one line on stderr: ``ssconv-jax <command>: error: <message>``); 130: interrupted (Ctrl-C).
+    Warnings are one line each too: ``ssconv-jax <command>: warning: <message>``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv  # until parsing has succeeded
@@ -110,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         prog, debug = f"{PROG} {args.command}", args.debug
         if extra:  # argparse would blame the top-level parser for a subcommand's extra arguments
             raise ParseError(prog, f"unrecognized arguments: {' '.join(extra)} (see `{prog} --help`)")
-        return int(args.func(args) or 0)
+        with one_line_warnings(prog):
+            return int(args.func(args) or 0)
     except (Exception, KeyboardInterrupt) as exc:
         code = exit_code(exc)
         if code is None:  # a bug: Python prints the traceback, exit status 1

@@ -14,9 +14,12 @@ not importing them keeps ``ssconv-jax --help`` free of jax.
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import warnings
+from collections.abc import Iterator
 
-__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "UsageError", "exit_code", "one_line"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "UsageError", "exit_code", "one_line", "one_line_warnings"]
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -26,14 +29,16 @@ _USER_ERRORS = (
     ("ssconv_jax.common.config", "ConfigError"),
     ("ssconv_jax.data.io.errors", "DatasetFormatError"),
     ("ssconv_jax.core.checks", "CapacityOverflowError"),
+    ("ssconv_jax.common.filelock", "FolderLockedError"),  # another process trains into --out
     ("yaml", "YAMLError"),  # a config file loaded without the ConfigError wrapper
 )
 #: Raised by the training loop after saving a checkpoint on Ctrl-C; has ``step`` and
 #: ``checkpoint_dir`` and a message that tells how to resume.
 _INTERRUPTED = ("ssconv_jax.training.loop", "TrainingInterrupted")
-# Builtins that are the user's doing: a wrong value, or a path that is missing / of the wrong kind.
-_BUILTIN_USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-                        PermissionError)
+# Builtins that are the user's doing: a wrong value, or a path that is missing / of the wrong kind
+# / already there (results that would be overwritten, a run folder that is not to be resumed).
+_BUILTIN_USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
+                        IsADirectoryError, PermissionError)
 
 
 class UsageError(Exception):
@@ -66,3 +71,16 @@ def one_line(exc: BaseException) -> str:
         text = str(exc)
     text = " ".join(part.strip() for part in text.splitlines() if part.strip())
     return text or type(exc).__name__
+
+
+@contextlib.contextmanager
+def one_line_warnings(prog: str) -> Iterator[None]:
+    """Within the block, a warning is printed to stderr as one line, ``<prog>: warning:
+    <message>`` (Python's default adds the file, the line and the source line of the warn call,
+    which mean nothing to a user of the command). The warning filters are left as they are."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {' '.join(str(message).split())}", file=file or sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield

@@ -119,6 +119,10 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
         if not _accepts(spec.evaluate, key):
             raise UsageError(f"{flag} does not apply to {spec.name} runs ({args.checkpoint})")
         options[key] = names_table(value) if key == "names" else value
+    if args.overwrite:
+        if not _accepts(spec.evaluate, "overwrite"):
+            raise UsageError(f"--overwrite does not apply to {spec.name} runs ({args.checkpoint})")
+        options["overwrite"] = True
     report = spec.evaluate(args.checkpoint, dataset=args.dataset, split=args.split,
                            objects=args.objects, out_dir=args.out, progress=not args.quiet,
                            **options)
@@ -143,6 +147,8 @@ def run_predict_cmd(args: argparse.Namespace) -> int:
     extra = {"obj_id": out["obj_id"], "n_points_in": out["n_points_in"], "time_s": out["time_s"],
              "stage1": {"R": out["R1"].tolist(), "t_m": out["t1"].tolist()},
              "checkpoint": str(args.checkpoint)}
+    if "n_dropped" in out:  # sampled points outside the network's grid (they did not vote)
+        extra["n_points_dropped"] = out["n_dropped"]
     if args.out:
         write_pose_json(args.out, out["R"], out["t"], extra)
         print(f"pose written to {args.out}")
@@ -202,7 +208,7 @@ def add_task_parsers(sub) -> None:
         help="score a trained run (its task is read from the run folder)",
         description="Evaluate a run folder of `ssconv-jax train` on its test data or on another\n"
                     "dataset / split, print the task's tables and write them under the run folder\n"
-                    "(or --out).",
+                    "(or --out; earlier results are kept unless --overwrite).",
         examples="  ssconv-jax evaluate --checkpoint runs/lm --dataset path/to/lm --split test\n"
                  "  ssconv-jax evaluate --checkpoint runs/cat --split real/test --iou legacy\n")
     p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
@@ -222,6 +228,9 @@ def add_task_parsers(sub) -> None:
                    help="checkpoint to score: best (the best validation step; the latest where a "
                         "run has none) or latest (default: the task's)")
     p.add_argument("--out", help="folder for the result files (default: under the run folder)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the results of an earlier evaluation of the same dataset and "
+                        "split (default: refuse)")
     add_quiet(p)
 
     p = add_command(

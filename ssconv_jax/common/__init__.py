@@ -1,2 +1,3 @@
 """Plumbing shared by every layer (standard library and numpy only): typed config dataclasses
-from plain dicts (``config``) and the one JSON writing policy (``jsonio``)."""
+from plain dicts (``config``), the one JSON writing policy (``jsonio``) and the lock that keeps
+one process at a time in a run folder (``filelock``)."""

@@ -3,8 +3,11 @@ loading (PNG, JSON, YAML, PLY) and back-projection of masked depth to a camera-f
 
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,13 +87,23 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, depth_scale: float, mask: 
 
 def read_png(path: str, kind: str) -> np.ndarray:
     """Read a PNG as ``kind``: "rgb" -> (H, W, 3) uint8; "depth" -> (H, W) uint16;
-    "mask" -> (H, W) bool (first channel > 127, so 0/255 and 3-channel 255 masks both work)."""
+    "mask" -> (H, W) bool (first channel > 127, so 0/255 and 3-channel 255 masks both work;
+    a 1-bit PNG as is).
+
+    A PNG's chunk checksums are verified first: PIL does not check them on the image data, so a
+    flipped byte could otherwise decode into different pixels without an error. An 8-bit depth
+    image is refused (it cannot hold millimetres: it is a visualisation, or was saved at the
+    wrong bit depth), and so is a colour image of more than 8 bits (it would wrap around)."""
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, f"{kind} image not found")
+    with open(path, "rb") as fh:
+        data = fh.read()
+    check_png_chunks(data, path)
     try:
-        with Image.open(path) as im:
-            arr = np.array(im)
+        with Image.open(io.BytesIO(data)) as im:
+            # a palette image's values are indices: its colours are the palette's
+            arr = np.array(im.convert("RGB") if kind == "rgb" and im.mode == "P" else im)
     except Exception as exc:  # PIL raises several types for bad files
         raise DatasetFormatError(path, f"cannot read {kind} image: {exc}") from exc
     if kind == "rgb":
@@ -98,12 +111,18 @@ def read_png(path: str, kind: str) -> np.ndarray:
             arr = np.repeat(arr[..., None], 3, axis=2)
         if arr.ndim != 3 or arr.shape[2] not in (3, 4):
             raise DatasetFormatError(path, f"expected an RGB image, got shape {arr.shape}")
-        return arr[..., :3].astype(np.uint8)
+        if arr.dtype != np.uint8:
+            raise DatasetFormatError(path, f"expected an 8-bit colour image, got {arr.dtype}")
+        return arr[..., :3]
     if kind == "depth":
         if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.integer):
             raise DatasetFormatError(
                 path, f"expected a single-channel integer depth image, got {arr.shape} {arr.dtype}"
             )
+        if arr.dtype.itemsize < 2:
+            raise DatasetFormatError(path, f"8-bit depth image ({arr.dtype}): depth must be a "
+                                           "16-bit PNG (value * depth_scale = mm); 8 bits cannot "
+                                           "hold millimetres")
         if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
             raise DatasetFormatError(path, "depth values outside the uint16 range")
         return arr.astype(np.uint16)
@@ -112,8 +131,36 @@ def read_png(path: str, kind: str) -> np.ndarray:
             arr = arr[..., 0]
         if arr.ndim != 2:
             raise DatasetFormatError(path, f"expected a mask image, got shape {arr.shape}")
-        return arr > 127
+        return arr.copy() if arr.dtype == bool else arr > 127
     raise ValueError(f"kind: expected 'rgb', 'depth' or 'mask', got {kind!r}")
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png_chunks(data: bytes, path: str) -> None:
+    """Verify the length and CRC-32 of every chunk of a PNG file's bytes (other formats, e.g.
+    a JPEG colour image, are left to PIL); :class:`DatasetFormatError` naming ``path``."""
+    if not data.startswith(PNG_SIGNATURE):
+        return
+    pos = len(PNG_SIGNATURE)
+    while pos < len(data):
+        if pos + 12 > len(data):
+            raise DatasetFormatError(path, f"corrupt PNG: truncated chunk at byte {pos}")
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        end = pos + 12 + length
+        if end > len(data):
+            raise DatasetFormatError(path, f"corrupt PNG: chunk at byte {pos} runs past the end "
+                                           "of the file")
+        body = data[pos + 4:pos + 8 + length]  # type and data, which the CRC covers
+        if zlib.crc32(body) != int.from_bytes(data[end - 4:end], "big"):
+            name = body[:4].decode("ascii", "replace")
+            raise DatasetFormatError(path, f"corrupt PNG: checksum of chunk {name!r} at byte "
+                                           f"{pos} does not match")
+        if body[:4] == b"IEND":
+            return
+        pos = end
+    raise DatasetFormatError(path, "corrupt PNG: no IEND chunk (truncated file?)")
 
 
 def read_json(path: str):
@@ -190,16 +237,63 @@ def check_rotation(R: np.ndarray, path: str, what: str, tol: float = 1e-3) -> No
                                        f"det = {np.linalg.det(R):.3f})")
 
 
+def check_intrinsics(K: np.ndarray, path: str, what: str) -> np.ndarray:
+    """``K`` (3, 3) if its focal lengths fx = K[0, 0], fy = K[1, 1] are finite and > 0 and its
+    principal point cx, cy finite, else a :class:`DatasetFormatError` naming ``path``, ``what``
+    (e.g. "image 3: cam_K") and the entry: fx = 0 would put every point at infinity."""
+    K = np.asarray(K, dtype=np.float64)
+    for name, value, positive in (("fx", K[0, 0], True), ("fy", K[1, 1], True),
+                                  ("cx", K[0, 2], False), ("cy", K[1, 2], False)):
+        value = float(value)
+        if not math.isfinite(value) or (positive and not value > 0):
+            rule = "a finite number > 0" if positive else "a finite number"
+            raise DatasetFormatError(path, f"{what}: {name} must be {rule}, got {value!r}")
+    return K
+
+
+def check_depth_scale(value, path: str, what: str) -> float:
+    """``value`` as a float if it is a finite number > 0 (mm per depth unit), else a
+    :class:`DatasetFormatError` naming ``path`` and ``what``."""
+    try:
+        scale = float(value)
+    except (TypeError, ValueError):
+        raise DatasetFormatError(path, f"{what}: depth_scale must be a number, got {value!r}") from None
+    if not (math.isfinite(scale) and scale > 0):
+        raise DatasetFormatError(path, f"{what}: depth_scale must be a finite number > 0, got {scale!r}")
+    return scale
+
+
+def check_frame_sizes(sizes: dict[str, tuple[str | None, tuple]], fallback: str | None = None) -> None:
+    """The images of one frame must share one size: ``sizes`` maps each image kind ("rgb",
+    "depth", "mask", ...) to (its path, its shape). The :class:`DatasetFormatError` names the
+    image whose size the others, which agree, do not share, so that a wrong-size depth or colour
+    image is not blamed on the mask; without such a majority it names the first image that
+    differs from the first one, and that one's path too. ``fallback`` names a file whose path
+    is not known (None)."""
+    shapes = {k: tuple(v[1][:2]) for k, v in sizes.items()}
+    if len(set(shapes.values())) <= 1:
+        return
+    for kind, shape in shapes.items():
+        others = {k: s for k, s in shapes.items() if k != kind}
+        if len(others) >= 2 and len(set(others.values())) == 1:
+            listed = ", ".join(f"{k} {s}" for k, s in others.items())
+            raise DatasetFormatError(sizes[kind][0] or fallback, f"{kind} image size {shape} differs "
+                                                                 f"from the frame's other images ({listed})")
+    first = next(iter(shapes))
+    odd = next(k for k in shapes if shapes[k] != shapes[first])
+    raise DatasetFormatError(sizes[odd][0] or fallback, f"{odd} image size {shapes[odd]} differs from "
+                                                        f"the {first} image {sizes[first][0]} size "
+                                                        f"{shapes[first]}")
+
+
 def make_sample(rgb, depth, mask, K, depth_scale, R, t, model: ObjectModelInfo, scene_id,
-                im_id, gt_id, mask_path: str) -> ObjectSample:
+                im_id, gt_id, mask_path: str, rgb_path: str | None = None,
+                depth_path: str | None = None) -> ObjectSample:
     """Assemble an :class:`ObjectSample` from one frame's arrays; ``mask_path`` names the mask
-    in the error raised when it selects no valid depth."""
-    if mask.shape != depth.shape:
-        raise DatasetFormatError(mask_path, f"mask shape {mask.shape} differs from depth "
-                                            f"shape {depth.shape}")
-    if rgb.shape[:2] != depth.shape:
-        raise DatasetFormatError(mask_path, f"rgb shape {rgb.shape[:2]} differs from depth "
-                                            f"shape {depth.shape}")
+    in the error raised when it selects no valid depth. Images of different sizes are an error
+    naming the wrong one (:func:`check_frame_sizes`)."""
+    check_frame_sizes({"rgb": (rgb_path, rgb.shape), "depth": (depth_path, depth.shape),
+                       "mask": (mask_path, mask.shape)}, fallback=mask_path)
     pts, pix = depth_to_points(depth, K, depth_scale, mask)
     if len(pts) == 0:
         raise EmptySampleError(mask_path, f"mask of object {model.obj_id} (scene {scene_id}, "

@@ -13,7 +13,6 @@ The objects of this task are the NOCS classes (``objects`` are NOCS class ids).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -32,7 +31,7 @@ from ssconv_jax.pipelines.category_task import (
     make_category_predictor,
     predict_frames,
 )
-from ssconv_jax.pipelines.driver import Report, TaskHooks, eval_folder, fit
+from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
 from ssconv_jax.pipelines.scaffold import collate_examples, fill_capacities, fill_size_priors
@@ -151,13 +150,14 @@ def load_category_model(run_dir, which: str = "best"):
 def evaluate_category(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "best",
                       n_iter: int | None = None, batch_size: int = 16, samples=None,
-                      iou_method: str = "exact") -> dict:
+                      iou_method: str = "exact", overwrite: bool = False) -> dict:
     """Score a trained category run on a NOCS split (default: the run's dataset and test split)
     with the NOCS protocol (ground-truth masks and classes as the detections; ``objects``: a
     subset of the trained classes). Writes ``results.json`` (mAP table, per-class AP, the
     legacy-IoU mAP for comparison) and ``ap_curves.png`` into ``out_dir`` (default:
-    :func:`~ssconv_jax.pipelines.driver.eval_folder`). Returns {"eval", "legacy", "table",
-    "legacy_table", "summary"}."""
+    :func:`~ssconv_jax.pipelines.driver.eval_folder`); results already there are replaced only
+    with ``overwrite`` (else FileExistsError, before anything is computed). Returns {"eval",
+    "legacy", "table", "legacy_table", "summary"}."""
     model, variables, config = load_category_model(run_dir, which)
     known = set(model.object_ids)
     want = set(objects) if objects else known
@@ -166,9 +166,11 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
         raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
     dataset = dataset or config.dataset
     split = split or config.test_split
+    if samples is None and dataset is None:
+        raise ValueError("dataset: the run has no dataset; give one")
+    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, PLOT_FILE), out_dir=out_dir,
+                             overwrite=overwrite)
     if samples is None:
-        if dataset is None:
-            raise ValueError("dataset: the run has no dataset; give one")
         samples, _ = load_category_samples(dataset, split, tuple(sorted(want)), config.max_points,
                                            progress=progress)
     samples = [s for s in samples if s.obj_id in want]
@@ -179,7 +181,6 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
                                       progress=progress)
     ev = evaluate_nocs(results, iou_method=iou_method)
     legacy = evaluate_nocs(results, iou_method="legacy")
-    out_dir = Path(out_dir) if out_dir else eval_folder(run_dir, dataset, split)
     timed = max(len(samples) - batch_size, 1)
     summary = {"n_images": len(results), "n_instances": len(samples),
                "instances_per_second": timed / max(seconds, 1e-9),
@@ -203,7 +204,7 @@ def describe_category_eval(out: dict, title: str) -> str:
 
 # ----------------------------------------------------------------------------- demo
 def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
-    out = evaluate_category(run_dir, dataset=test_root, progress=progress)
+    out = evaluate_category(run_dir, dataset=test_root, progress=progress, overwrite=True)  # its own
     return Report(describe_category_eval(out, "held-out synthetic scenes (unseen shapes)"),
                   {"evaluation": out["summary"]}, out)
 

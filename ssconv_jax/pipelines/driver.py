@@ -9,23 +9,31 @@ object ids, the validation split, the trainer call and its metadata, the summary
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import jax
+
+from ssconv_jax.common.config import ConfigError
+from ssconv_jax.common.filelock import folder_lock
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.pipelines.run_config import apply_overrides, config_differences
 from ssconv_jax.pipelines.scaffold import check_overflow, objects_of, split_train_val
+from ssconv_jax.training.checkpoints import latest_step
 from ssconv_jax.training.loop import train as run_training
 from ssconv_jax.training.run_files import CONFIG_FILE, load_run_config
 
-__all__ = ["DemoConfig", "Report", "TaskHooks", "demo", "eval_folder", "fit", "time_lines"]
+__all__ = ["DemoConfig", "Report", "TaskHooks", "demo", "eval_folder", "fit", "results_folder",
+           "time_lines"]
 
 EVAL_DIR = "eval"
 SOURCE_FILE = "source.json"
@@ -79,47 +87,81 @@ def fit(hooks: TaskHooks, config, out_dir, *, resume: bool = True, progress: boo
         stop_after: int | None = None, samples=None) -> dict:
     """Train ``config`` into the run folder ``out_dir``; returns {"state", "summary"}.
 
-    A folder that already holds a run of this task is resumed: the given config must equal the
-    one the run was started with (otherwise ValueError listing each differing key), except for
-    a larger ``train.steps``, which extends the run. The run keeps the config it resolved
-    (measured capacities, object ids, decay steps), so it rebuilds the identical network.
-    ``config.json`` stores ``meta = {"task", "run": resolved config, "given": config as given}``.
-    ``samples`` (optional) are trained on instead of reading ``config.dataset``.
+    A folder that already holds a run of this task (a checkpoint) is resumed: the given config
+    must equal the one the run was started with (otherwise ValueError listing each differing
+    key), except for a larger ``train.steps``, which extends the run. The run keeps the config
+    it resolved (measured capacities, object ids, decay steps), so it rebuilds the identical
+    network. ``config.json`` stores ``meta = {"task", "run": resolved config, "given": config as
+    given}``; the saved configs are validated as a fresh one is (errors name config.json). A
+    ``config.json`` without any checkpoint (a run that died before its first one) is not
+    resumed: the given config replaces it, with a warning.
+
+    The folder is locked for the call (``run.lock``): a second process training into it gets
+    FolderLockedError naming the first one's pid. ``samples`` (optional) are trained on
+    instead of reading ``config.dataset``.
     """
     out_dir = Path(out_dir)
-    given = config
-    if resume and (out_dir / CONFIG_FILE).exists():
-        _, meta = load_run_config(out_dir)
-        if meta.get("task") != hooks.name:
-            raise ValueError(f"out_dir: {out_dir} holds a {meta.get('task')!r} run, not {hooks.name!r}")
-        saved = hooks.config_class.from_dict(meta["run"])
-        if "given" in meta:
-            diffs = config_differences(meta["given"], given.to_dict())
-            if diffs:
-                raise ValueError(f"out_dir: {out_dir} holds a run started with other settings "
-                                 f"(only a larger train.steps may change): {'; '.join(diffs)}")
-            saved = dataclasses.replace(saved, train=dataclasses.replace(
-                saved.train, steps=given.train.steps))
-        config = saved
-    if samples is None:
-        samples = hooks.load_samples(config, progress)
-    objects, samples = objects_of(samples, config.objects)
-    train_s, val_s = split_train_val(samples, getattr(config, "val_fraction", 0.0), config.train.seed)
-    model = hooks.build_model(config, dataclasses.replace(config.model, object_ids=objects), train_s)
-    batches = hooks.batches(config, model, train_s)
-    tcfg = dataclasses.replace(config.train, out_dir=os.fspath(out_dir), progress=progress,
-                               decay_steps=config.train.decay_steps or batches.steps_per_epoch)
-    config = dataclasses.replace(config, objects=objects, model=model, train=tcfg)
-    task = hooks.task(config, val_s)
-    t0 = time.time()
-    state, summary = run_training(task, tcfg, batches, resume=resume,
-                                  meta={"task": hooks.name, "run": config.to_dict(),
-                                        "given": given.to_dict()},
-                                  stop_after=stop_after, callback=check_overflow)
+    # one process at a time in a run folder (process 0 of a multi-process run holds it for all)
+    lock = folder_lock(out_dir) if jax.process_index() == 0 else contextlib.nullcontext()
+    with lock:
+        given = config
+        if resume and (out_dir / CONFIG_FILE).exists():
+            if latest_step(out_dir) is None:
+                # a run that died before its first checkpoint has nothing to resume: its config
+                # must not stand in for the given one (which is validated and used instead)
+                warnings.warn(f"{out_dir / CONFIG_FILE}: that run saved no checkpoint; starting "
+                              "afresh with the given settings (its config.json is replaced)",
+                              stacklevel=3)
+            else:
+                config = _resumed_config(hooks, out_dir, given)
+        if samples is None:
+            samples = hooks.load_samples(config, progress)
+        objects, samples = objects_of(samples, config.objects)
+        train_s, val_s = split_train_val(samples, getattr(config, "val_fraction", 0.0),
+                                         config.train.seed)
+        model = hooks.build_model(config, dataclasses.replace(config.model, object_ids=objects),
+                                  train_s)
+        batches = hooks.batches(config, model, train_s)
+        tcfg = dataclasses.replace(config.train, out_dir=os.fspath(out_dir), progress=progress)
+        config = dataclasses.replace(config, objects=objects, model=model, train=tcfg)
+        # what config.json will hold must load back (resume, evaluate): checked before writing
+        hooks.config_class.from_dict(config.to_dict())
+        task = hooks.task(config, val_s)
+        t0 = time.time()
+        state, summary = run_training(task, tcfg, batches, resume=resume,
+                                      meta={"task": hooks.name, "run": config.to_dict(),
+                                            "given": given.to_dict()},
+                                      stop_after=stop_after, callback=check_overflow)
     summary["train_seconds"] = time.time() - t0
     summary["config"] = config.to_dict()
     summary["n_train"], summary["n_val"] = len(train_s), len(val_s)
     return {"state": state, "summary": summary}
+
+
+def _resumed_config(hooks: TaskHooks, out_dir: Path, given):
+    """The resolved config of the run in ``out_dir`` (which has a checkpoint), validated the
+    same way as a fresh one (errors name config.json); ``given`` must equal the config the run
+    was started with, except for a larger ``train.steps``."""
+    path = out_dir / CONFIG_FILE
+    _, meta = load_run_config(out_dir)
+    if meta.get("task") != hooks.name:
+        raise ValueError(f"out_dir: {out_dir} holds a {meta.get('task')!r} run, not {hooks.name!r}")
+    try:
+        saved = hooks.config_class.from_dict(meta["run"])
+        if "given" in meta:
+            hooks.config_class.from_dict(meta["given"])
+    except KeyError:
+        raise ConfigError(f"{path}: meta has no 'run' config") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    if "given" in meta:
+        diffs = config_differences(meta["given"], given.to_dict())
+        if diffs:
+            raise ValueError(f"out_dir: {out_dir} holds a run started with other settings "
+                             f"(only a larger train.steps may change): {'; '.join(diffs)}")
+        saved = dataclasses.replace(saved, train=dataclasses.replace(
+            saved.train, steps=given.train.steps))
+    return saved
 
 
 def eval_folder(run_dir, dataset, split: str) -> Path:
@@ -137,7 +179,23 @@ def eval_folder(run_dir, dataset, split: str) -> Path:
             digest = hashlib.sha1(str(source).encode()).hexdigest()[:8]
             folder = folder.with_name(f"{name}-{digest}")
             marker = folder / SOURCE_FILE
-    write_json(marker, source)
+    if not marker.exists():
+        write_json(marker, source)
+    return folder
+
+
+def results_folder(run_dir, dataset, split: str, files, *, out_dir=None,
+                   overwrite: bool = False) -> Path:
+    """The folder an evaluation writes ``files`` into: ``out_dir``, else
+    :func:`eval_folder`. Checked before the evaluation runs: results already there are not
+    replaced unless ``overwrite`` (FileExistsError naming the file)."""
+    folder = Path(out_dir) if out_dir else eval_folder(run_dir, dataset, split)
+    existing = [folder / f for f in files if (folder / f).exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"{existing[0]} holds the results of an earlier evaluation; pass "
+                              "overwrite=True (--overwrite) to replace them, or another out_dir "
+                              "(--out)")
+    folder.mkdir(parents=True, exist_ok=True)
     return folder
 
 

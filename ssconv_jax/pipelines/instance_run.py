@@ -15,8 +15,8 @@ flow) are :mod:`ssconv_jax.pipelines.driver` and :mod:`ssconv_jax.pipelines.scaf
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -29,7 +29,7 @@ from ssconv_jax.data.sample import EmptySampleError
 from ssconv_jax.metrics.instance_eval import evaluate_predictor
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.instance import InstancePoseNet
-from ssconv_jax.pipelines.driver import Report, TaskHooks, eval_folder, fit
+from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.instance_task import (
     MODEL_KEYS,
@@ -45,8 +45,8 @@ from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, ob
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import load_run_config
 
-__all__ = ["InstanceRunConfig", "demo_instance", "describe_instance_eval", "evaluate_instance",
-           "load_instance_model", "load_split", "predict_instance", "train_instance",
+__all__ = ["MAX_DROPPED_FRACTION", "InstanceRunConfig", "demo_instance", "describe_instance_eval",
+           "evaluate_instance", "load_instance_model", "load_split", "predict_instance", "train_instance",
            "trained_equivariance"]
 
 RESULTS_FILE = "results.json"
@@ -63,7 +63,7 @@ class InstanceRunConfig(ConfigMixin):
         mask: "visib" or "full" (which BOP mask segments the cloud).
         model: the network (object_ids are filled from ``objects``; capacities left None
             are measured on the training clouds with ``capacity_margin``).
-        train: optimiser and loop settings (``decay_steps`` 0 = one epoch).
+        train: optimiser and loop settings (the schedule is in steps; ``decay_steps`` 0 = constant).
         n_model_points: model points of the ADD(-S) loss.
         augment_rot_deg, augment_trans_m: jitter of the observed cloud (paper: 5 deg, 2 cm);
             augment_so3: rotate uniformly instead (for the MLP head, which must learn every
@@ -174,14 +174,16 @@ def load_instance_model(run_dir, which: str = "best"):
 # ----------------------------------------------------------------------------- evaluation
 def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "best",
-                      n_iter: int | None = None, batch_size: int = 16, samples=None, names=None):
+                      n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
+                      overwrite: bool = False):
     """Score a trained run on a BOP split (default: the run's dataset and test split).
 
     Writes ``results.json`` (summary + per-sample rows) and ``results_bop.csv`` into
     ``out_dir`` (default: :func:`~ssconv_jax.pipelines.driver.eval_folder`, one folder per
-    dataset and split). Object names come from the dataset (:func:`dataset_object_names`)
-    unless ``names`` maps ids to names. ``samples`` are scored instead of reading the split.
-    Returns the EvalResult.
+    dataset and split); results already there are replaced only with ``overwrite`` (else
+    FileExistsError, before anything is computed). Object names come from the dataset
+    (:func:`dataset_object_names`) unless ``names`` maps ids to names. ``samples`` are scored
+    instead of reading the split. Returns the EvalResult.
     """
     net, variables, config = load_instance_model(run_dir, which)
     known = set(config.model.object_ids)
@@ -191,17 +193,17 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     missing = sorted(set(want) - known)
     if missing:
         raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+    if samples is None and dataset is None:
+        raise ValueError("dataset: the run has no dataset; give one")
+    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, BOP_CSV_FILE),
+                             out_dir=out_dir, overwrite=overwrite)
     if samples is None:
-        if dataset is None:
-            raise ValueError("dataset: the run has no dataset; give one")
         samples = load_split(dataset, split, want, config.mask, progress)
     if names is None:
         names = dataset_object_names(dataset) if dataset is not None else {}
     pred = make_predictor(net, variables, n_iter=n_iter)
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known})
-    out_dir = Path(out_dir) if out_dir else eval_folder(run_dir, dataset, split)
-    out_dir.mkdir(parents=True, exist_ok=True)
     res.to_json(out_dir / RESULTS_FILE)
     res.write_bop_csv(out_dir / BOP_CSV_FILE)
     return res
@@ -225,11 +227,22 @@ def evaluation_summary(res) -> dict:
 
 
 # ----------------------------------------------------------------------------- prediction
+#: ``predict_instance`` refuses a cloud when more than this fraction of its points falls outside
+#: the network's grid (the pose would be a guess; typically a cloud in millimetres given as metres)
+MAX_DROPPED_FRACTION = 0.5
+
+
 def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_iter=None,
-                     which: str = "best", seed: int = 0) -> dict:
+                     which: str = "best", seed: int = 0,
+                     max_dropped_fraction: float = MAX_DROPPED_FRACTION) -> dict:
     """Pose of one segmented cloud: points (P, 3) metres (camera frame), rgb (P, 3) in [0, 1]
     (grey when None). The cloud is resampled to the network's N points. Returns
-    {"R", "t", "R1", "t1", "obj_id", "n_points_in", "time_s"} (time_s includes compilation)."""
+    {"R", "t", "R1", "t1", "obj_id", "n_points_in", "n_dropped", "time_s"} (time_s includes
+    compilation; n_dropped: sampled points outside the network's grid, which do not vote).
+
+    Points outside the grid are counted by the network: more than ``max_dropped_fraction`` of
+    them is a ValueError (saying how far the cloud spans, and that a cloud in millimetres needs
+    ``units="mm"``); fewer, but some, is a warning."""
     net, variables, config = load_instance_model(run_dir, which)
     points = np.asarray(points, np.float32)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
@@ -247,13 +260,33 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
     oi = object_index([obj_id], ids)
     idx, _ = choose_indices(len(points), config.model.encoder.n_points, np.random.default_rng(seed))
     run = checked_predictor(eval_apply(config.model, n_iter), variables, MODEL_KEYS,
-                            ("R", "t", "R1", "t1"))
+                            ("R", "t", "R1", "t1", "n_dropped"))
     t0 = time.time()
     out = run({"points": points[idx][None], "rgb": rgb[idx][None],
                "valid_points": np.ones((1, len(idx)), bool), "obj_index": jnp.asarray(oi)})
     out = {k: v[0] for k, v in out.items()}
-    out.update(obj_id=int(obj_id), n_points_in=int(len(points)), time_s=time.time() - t0)
+    dropped = int(out.pop("n_dropped"))
+    _check_in_grid(dropped, len(idx), points, config.model.encoder, max_dropped_fraction)
+    out.update(obj_id=int(obj_id), n_points_in=int(len(points)), n_dropped=dropped,
+               time_s=time.time() - t0)
     return out
+
+
+def _check_in_grid(dropped: int, n: int, points: np.ndarray, encoder, max_fraction: float) -> None:
+    """Refuse (ValueError) or warn about the ``dropped`` of ``n`` sampled points that the network
+    counted outside its grid (see :func:`predict_instance`)."""
+    if dropped == 0:
+        return
+    extent = encoder.grid * encoder.voxel_size
+    what = (f"{dropped} of the {n} sampled points ({100 * dropped / n:.0f} %) fall outside the "
+            f"network's grid ({encoder.grid} voxels of {encoder.voxel_size:g} m: {extent:g} m "
+            f"around the cloud's centroid)")
+    if dropped > max_fraction * n:
+        span = float(np.max(np.ptp(points, axis=0)))
+        raise ValueError(f"points: {what}, so the pose would be a guess; the cloud spans "
+                         f"{span:.3g} m: is it in millimetres? (ssconv-jax predict --units mm, "
+                         f"load_cloud(..., units='mm'))")
+    warnings.warn(f"points: {what}; they are ignored", stacklevel=3)
 
 
 def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None, which: str = "best",
@@ -275,7 +308,9 @@ def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None,
 def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
     config = InstanceRunConfig.from_dict(load_run_config(run_dir)[1]["run"])
     test = load_split(test_root, config.test_split, config.model.object_ids, config.mask, progress)
-    res = evaluate_instance(run_dir, dataset=test_root, progress=progress, samples=test)
+    # a rerun demo scores its own run again: replacing its own results is what it is for
+    res = evaluate_instance(run_dir, dataset=test_root, progress=progress, samples=test,
+                            overwrite=True)
     # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
     equi = trained_equivariance(run_dir, n_samples=16, samples=test)
     eq = {k: v for k, v in equi.items() if k != "per_rotation"}

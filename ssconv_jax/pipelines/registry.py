@@ -55,7 +55,8 @@ class TaskSpec:
     train(config, out_dir, *, resume=True, progress=True, stop_after=None, samples=None)
         -> {"state", "summary"}.
     evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True,
-        which="best", **task_options) -> Report (``.text`` what to print, ``.summary``).
+        which="best", overwrite=False, **task_options) -> Report (``.text`` what to print,
+        ``.summary``); existing results are replaced only with ``overwrite``.
     demo(out_dir, preset="cpu", *, progress=True, overrides=None, resume=True) -> Report.
     predict(run_dir, points, rgb=None, obj_id=None, n_iter=None, which="best") -> dict, or None
         where the task has no single-cloud prediction.
@@ -72,9 +73,10 @@ class TaskSpec:
 
 def _reporting(evaluate: Callable, describe: Callable, summarize: Callable) -> Callable:
     def report(run_dir, *, dataset=None, split=None, objects=None, out_dir=None,
-               progress: bool = True, which: str = "best", **task_options) -> Report:
+               progress: bool = True, which: str = "best", overwrite: bool = False,
+               **task_options) -> Report:
         res = evaluate(run_dir, dataset=dataset, split=split, objects=objects, out_dir=out_dir,
-                       progress=progress, which=which, **task_options)
+                       progress=progress, which=which, overwrite=overwrite, **task_options)
         title = f"{dataset or 'run dataset'} / {split or 'test split'}"
         return Report(describe(res, title), summarize(res), res)
 

@@ -13,12 +13,19 @@ The run configs themselves are dataclasses with :class:`~ssconv_jax.common.confi
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import yaml
 
 from ssconv_jax.common.config import ConfigError
-from ssconv_jax.training.checkpoints import BEST_DIR, CHECKPOINT_DIR, latest_step, restore_checkpoint
+from ssconv_jax.training.checkpoints import (
+    BEST_DIR,
+    CHECKPOINT_DIR,
+    CheckpointRestoreError,
+    latest_step,
+    restore_checkpoint,
+)
 from ssconv_jax.training.run_files import CONFIG_FILE, load_run_config
 
 __all__ = ["RUN_LOCAL_KEYS", "apply_overrides", "check_run_fields", "config_differences",
@@ -81,12 +88,15 @@ def apply_overrides(config, overrides):
             raise ConfigError(f"--set: expected key=value, got {item!r}")
         key, value = item.split("=", 1)
         node, parts = d, key.strip().split(".")
+        unset = False  # inside an optional part that was null: from_dict checks its keys
         for i, p in enumerate(parts[:-1]):
+            if p in node and node[p] is None:  # e.g. model.steering.head: null (= stage 1's)
+                node[p], unset = {}, True
             if not isinstance(node.get(p), dict):
                 where = ".".join(parts[:i + 1])
                 raise ConfigError(f"--set {key}: unknown section {where!r}")
             node = node[p]
-        if parts[-1] not in node:
+        if parts[-1] not in node and not unset:
             raise ConfigError(f"--set {key}: unknown key; known here: {', '.join(sorted(node))}")
         try:
             node[parts[-1]] = yaml.safe_load(value)
@@ -122,8 +132,9 @@ def config_differences(saved: dict, given: dict, allow_more_steps: bool = True) 
 
 def restore_run(run_dir, task: str, which: str = "best"):
     """(meta of config.json, variables {"params", "batch_stats"}) of a run folder of ``task``;
-    ``which`` = "best" (falls back to the latest checkpoint when the run has no best/) or
-    "latest". Clear errors for a missing folder, another task's run or no checkpoint."""
+    ``which`` = "best" (falls back to the latest checkpoint when the run has no best/, or its
+    best does not restore) or "latest" (the newest step that restores). Clear errors for a
+    missing folder, another task's run or no checkpoint; a skipped step is a one-line warning."""
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG_FILE).exists():
         raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
@@ -137,5 +148,11 @@ def restore_run(run_dir, task: str, which: str = "best"):
         where = run_dir / CHECKPOINT_DIR
     if latest_step(where) is None:
         raise FileNotFoundError(f"checkpoint: no checkpoint under {run_dir}")
-    ckpt = restore_checkpoint(where)
+    try:  # the newest step that restores (a damaged newer one is skipped with a warning)
+        ckpt = restore_checkpoint(where)
+    except CheckpointRestoreError as exc:
+        if where.name != BEST_DIR or latest_step(run_dir / CHECKPOINT_DIR) is None:
+            raise
+        warnings.warn(f"{exc}; using the latest checkpoint instead", stacklevel=2)
+        ckpt = restore_checkpoint(run_dir / CHECKPOINT_DIR)
     return meta, {"params": ckpt["params"], "batch_stats": ckpt["batch_stats"]}

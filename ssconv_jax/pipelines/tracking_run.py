@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from ssconv_jax.metrics.tracking import tracking_metrics
 from ssconv_jax.models.category import CategoryPoseNet
 from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
 from ssconv_jax.pipelines.category_task import category_task, make_category_predictor
-from ssconv_jax.pipelines.driver import Report, TaskHooks, eval_folder, fit
+from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
 from ssconv_jax.pipelines.scaffold import fill_capacities
@@ -134,11 +133,13 @@ def load_tracking_model(run_dir, which: str = "latest"):
 # ----------------------------------------------------------------------------- evaluation
 def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "latest",
-                      seed: int = 0) -> dict:
+                      seed: int = 0, overwrite: bool = False) -> dict:
     """Track every object of every video of a NOCS split (6-PACK protocol: the first frame's
     ground truth plus +-init_noise_m) and score the tracks of the trained classes (or of
     ``objects``). Writes ``tracking_results.json`` into ``out_dir`` (default:
-    :func:`~ssconv_jax.pipelines.driver.eval_folder`); returns {"metrics", "table", "summary"}.
+    :func:`~ssconv_jax.pipelines.driver.eval_folder`; results already there are replaced only
+    with ``overwrite``, else FileExistsError before anything is computed); returns {"metrics",
+    "table", "summary"}.
     ``which`` defaults to "latest": a tracking run has no validation to pick a best one."""
     model, variables, config = load_tracking_model(run_dir, which)
     known = set(model.object_ids)
@@ -150,13 +151,14 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     split = split or config.test_split
     if dataset is None:
         raise ValueError("dataset: the run has no dataset; give one")
+    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE,), out_dir=out_dir,
+                             overwrite=overwrite)
     ds = NocsDataset(dataset, split)
     pred = make_category_predictor(model, variables)
     res = track_dataset(pred, ds, model.object_ids, model.encoder.n_points, config.track_batch, seed=seed,
                         progress=progress, init_noise_m=config.init_noise_m, enlarge=config.enlarge)
     tracks = [t for t in res["tracks"] if t["class_id"] in want]
     metrics = tracking_metrics(tracks)
-    out_dir = Path(out_dir) if out_dir else eval_folder(run_dir, dataset, split)
     summary = {"fps": res["fps"], "objects_per_second": res["objects_per_second"],
                "frames": res["frames"], "tracks": len(tracks), "metrics": metrics.to_dict()}
     write_json(out_dir / RESULTS_FILE, summary)
@@ -174,7 +176,7 @@ def describe_tracking_eval(out: dict, title: str) -> str:
 
 # ----------------------------------------------------------------------------- demo
 def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
-    out = evaluate_tracking(run_dir, dataset=test_root, progress=progress)
+    out = evaluate_tracking(run_dir, dataset=test_root, progress=progress, overwrite=True)  # its own
     return Report(describe_tracking_eval(out, "held-out synthetic videos (unseen shapes, 6-PACK "
                                               "protocol)"), {"evaluation": out["summary"]}, out)
 

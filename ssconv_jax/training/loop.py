@@ -307,7 +307,9 @@ def train(task: TrainTask, config: TrainConfig, batch_fn: BatchFn, *, resume: bo
       batch_fn: ``batch_fn(step) -> {name: np.ndarray}``, a pure function of the 0-based step with
         the same shapes every step (a new shape recompiles the step).
       resume: continue from the latest checkpoint in ``out_dir/checkpoints`` when there is one
-        (log lines after it are dropped); False refuses to start over existing checkpoints.
+        (log lines after it are dropped); a newer step that does not restore is moved to
+        ``out_dir/skipped_checkpoints/`` with a warning saying why, and the run continues from
+        the newest one that does. False refuses to start over existing checkpoints.
       meta: JSON-serialisable dict stored in ``config.json`` (e.g. the model config); None keeps
         the one already there.
       stop_after: run at most this many updates in this call, then checkpoint and return
@@ -324,6 +326,9 @@ def train(task: TrainTask, config: TrainConfig, batch_fn: BatchFn, *, resume: bo
     Raises:
       NonFiniteLossError (a FloatingPointError) naming the step whose loss or gradient was not
       finite; the non-finite update is not applied and not saved.
+      FolderLockedError naming the pid of another process that trains into ``out_dir`` (the
+      folder is locked for the call: ``out_dir/run.lock``); CheckpointRestoreError when no
+      checkpoint of ``out_dir`` restores.
       TrainingInterrupted (a KeyboardInterrupt) on Ctrl-C, or a KeyboardInterrupt raised in
       ``batch_fn`` or ``callback``: the last completed step is checkpointed first (an interrupt
       while the next batch is built waits for the running step's log, eval and checkpoint).

@@ -1,5 +1,7 @@
 """What one ``train`` call records in its run folder: ``config.json``, log lines, the periodic and
-the best checkpoints, and, when resuming, the restore of the latest checkpoint.
+the best checkpoints, and, when resuming, the restore of the newest checkpoint that restores.
+The folder is locked from :meth:`RunRecorder.open` to :meth:`RunRecorder.close`
+(:mod:`ssconv_jax.common.filelock`), so two processes never train into it at once.
 
 :class:`RunRecorder` is the stateful side of :mod:`ssconv_jax.training.run_files` (plain files)
 and :mod:`ssconv_jax.training.checkpoints` (orbax); the loop (:mod:`ssconv_jax.training.loop`)
@@ -8,6 +10,8 @@ drives it. With ``out_dir=None`` it writes nothing and only keeps track of the b
 
 from __future__ import annotations
 
+import contextlib
+import shutil
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -16,7 +20,14 @@ from typing import IO, Any
 import jax
 import orbax.checkpoint as ocp
 
-from ssconv_jax.training.checkpoints import BEST_DIR, CHECKPOINT_DIR, abstract_tree
+from ssconv_jax.common.filelock import folder_lock
+from ssconv_jax.training.checkpoints import (
+    BEST_DIR,
+    CHECKPOINT_DIR,
+    abstract_tree,
+    restore_newest,
+    skipped_message,
+)
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import (
     CONFIG_FILE,
@@ -31,8 +42,10 @@ from ssconv_jax.training.run_files import (
 )
 from ssconv_jax.training.state import TrainState, TrainTask
 
-__all__ = ["OPTIMIZER_FIELDS", "RunRecorder"]
+__all__ = ["OPTIMIZER_FIELDS", "SKIPPED_DIR", "RunRecorder"]
 
+#: Sub-folder of a run folder where the checkpoints that did not restore on resume are kept.
+SKIPPED_DIR = "skipped_checkpoints"
 #: TrainConfig fields that change the trajectory: resuming with other values warns.
 OPTIMIZER_FIELDS = ("batch_size", "lr", "b1", "b2", "decay_steps", "decay_rate", "clip_norm", "seed")
 
@@ -60,17 +73,28 @@ class RunRecorder:
         self.last_saved = -1
         self.time_offset = 0.0
         self.writer = True
+        self._lock = contextlib.ExitStack()  # the run folder's lock, from open() to close()
         self.best_metric: str | None = getattr(task, "best_metric", None)
         self.best_mode: str = getattr(task, "best_mode", "max")
         if self.best_metric is not None and self.best_mode not in ("max", "min"):
             raise ValueError(f"best_mode must be 'max' or 'min', got {self.best_mode!r}")
 
     def open(self, start_state: TrainState, resume: bool, meta: Mapping[str, Any] | None) -> TrainState:
-        """Create the run files and managers; returns the latest checkpoint when resuming, else
-        ``start_state``. Raises FileExistsError over existing checkpoints when not ``resume``."""
+        """Lock the run folder, create the run files and managers; returns the newest checkpoint
+        that restores when resuming (a damaged newer one is moved to ``skipped_checkpoints/``
+        with a warning saying why), else ``start_state``.
+
+        Raises FolderLockedError when another process trains into the folder, FileExistsError
+        over existing checkpoints when not ``resume``, CheckpointRestoreError when no
+        checkpoint restores."""
         cfg, out = self.config, self.out
         if out is None:
             return start_state
+        # only process 0 writes the plain files, so processes sharing out_dir do not interleave
+        # lines; it alone holds the folder's lock (the others are the same run)
+        self.writer = jax.process_index() == 0
+        if self.writer:
+            self._lock.enter_context(folder_lock(out))
         out.mkdir(parents=True, exist_ok=True)
         keep = cfg.keep_checkpoints or None
         self.ckpt = ocp.CheckpointManager(out / CHECKPOINT_DIR,
@@ -79,6 +103,10 @@ class RunRecorder:
         if latest is not None and not resume:
             raise FileExistsError(f"{out / CHECKPOINT_DIR} already holds step {latest}; "
                                   "pass resume=True or use a fresh out_dir")
+        state = start_state
+        if latest is not None:  # restored before anything is written: a refusal changes nothing
+            latest, state = self._restore_newest(start_state)
+            self.last_saved = latest
         if (out / CONFIG_FILE).exists():
             old_cfg, old_meta = load_run_config(out)
             meta = old_meta if meta is None else meta
@@ -86,15 +114,8 @@ class RunRecorder:
             if changed and latest is not None:
                 warnings.warn(f"resuming {out} with changed settings {changed}: the run will not "
                               "match an uninterrupted one", stacklevel=4)
-        # only process 0 writes the plain files, so processes sharing out_dir do not interleave lines
-        self.writer = jax.process_index() == 0
         if self.writer:
             save_run_config(out, cfg, meta)
-        state = start_state
-        if latest is not None:
-            skeleton = abstract_tree(start_state, self.sharding)  # straight onto the mesh
-            state = self.ckpt.restore(latest, args=ocp.args.StandardRestore(skeleton))
-            self.last_saved = latest
         restored = int(state.step)
         name = self.best_metric
         if name is not None and getattr(self.task, "evaluate", None) is not None:
@@ -111,16 +132,43 @@ class RunRecorder:
             self.log_file = open(out / LOG_FILE, "a")  # noqa: SIM115 - closed in close()
         return state
 
+    def _restore_newest(self, start_state: TrainState) -> tuple[int, TrainState]:
+        """(step, state) of the newest checkpoint that restores, straight onto the mesh. Newer
+        steps that do not restore are moved out of ``checkpoints/`` (the run saves those step
+        numbers again) into ``skipped_checkpoints/``, not deleted, with one warning line."""
+        skeleton = abstract_tree(start_state, self.sharding)
+        step, state, skipped = restore_newest(self.ckpt, lambda _: skeleton)
+        if skipped:
+            moved = []
+            if self.writer:
+                for s, _ in skipped:
+                    dest = self.out / SKIPPED_DIR / str(s)
+                    n = 1
+                    while dest.exists():  # an earlier skip of the same step number
+                        dest, n = self.out / SKIPPED_DIR / f"{s}-{n}", n + 1
+                    dest.parent.mkdir(exist_ok=True)
+                    shutil.move(self.out / CHECKPOINT_DIR / str(s), dest)
+                    moved.append(dest.name)
+                self.ckpt.reload()
+            where = f"; moved to {SKIPPED_DIR}/{', '.join(moved)}" if moved else ""
+            warnings.warn(skipped_message(self.out / CHECKPOINT_DIR, skipped, step) + where,
+                          stacklevel=5)
+        return step, state
+
     def close(self):
-        """Wait for pending checkpoint writes and close the managers and the log."""
-        for manager in (self.ckpt, self.best_mngr):
-            if manager is not None:
-                manager.wait_until_finished()  # async saves must land before we return or raise
-                manager.close()
-        self.ckpt = self.best_mngr = None
-        if self.log_file is not None:
-            self.log_file.close()
-            self.log_file = None
+        """Wait for pending checkpoint writes, close the managers and the log, release the
+        folder's lock."""
+        try:
+            for manager in (self.ckpt, self.best_mngr):
+                if manager is not None:
+                    manager.wait_until_finished()  # async saves must land before we return or raise
+                    manager.close()
+            self.ckpt = self.best_mngr = None
+            if self.log_file is not None:
+                self.log_file.close()
+                self.log_file = None
+        finally:
+            self._lock.close()
 
     def log(self, row: Mapping[str, Any]):
         """Append one line to ``log.jsonl`` (flushed, so a crash keeps it)."""

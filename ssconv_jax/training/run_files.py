@@ -21,6 +21,7 @@ from typing import Any
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from ssconv_jax.common.config import ConfigError
 from ssconv_jax.common.jsonio import dumps, write_json
 from ssconv_jax.training.config import TrainConfig
 
@@ -38,9 +39,22 @@ def save_run_config(out_dir: str | os.PathLike, config: TrainConfig, meta: Mappi
 
 
 def load_run_config(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, Any]]:
-    """(TrainConfig, meta dict) from a run folder's ``config.json``."""
-    data = json.loads((Path(out_dir) / CONFIG_FILE).read_text())
-    return TrainConfig.from_dict(data["train"]), dict(data.get("meta") or {})
+    """(TrainConfig, meta dict) from a run folder's ``config.json``; a file that is not valid
+    JSON or whose ``train`` section does not validate is a ConfigError naming the file."""
+    path = Path(out_dir) / CONFIG_FILE
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+        raise ConfigError(f"{path}: not a run config (no 'train' section)")
+    meta = data.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{path}: 'meta' must be a mapping")
+    try:
+        return TrainConfig.from_dict(data["train"]), dict(meta)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def log_line(row: Mapping[str, Any]) -> str:

@@ -63,6 +63,14 @@ def test_overrides_name_the_key():
             apply_overrides(InstanceRunConfig(), [item])
 
 
+def test_overrides_reach_into_an_optional_part_left_null():
+    cfg = apply_overrides(InstanceRunConfig(), ["model.steering.head.kind=mlp"])
+    assert cfg.model.steering.head.kind == "mlp" and cfg.model.stage2_head.kind == "mlp"
+    assert cfg.model.head.kind == "equivariant"  # stage 1 keeps its own
+    with pytest.raises(ConfigError, match="steering.head: unknown key.*'kine'"):
+        apply_overrides(InstanceRunConfig(), ["model.steering.head.kine=mlp"])
+
+
 def test_model_overrides_are_type_checked():
     with pytest.raises(ConfigError, match="n_points"):
         apply_overrides(InstanceRunConfig(), ["model.encoder.n_points=abc"])

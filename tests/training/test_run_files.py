@@ -5,6 +5,7 @@ import math
 
 import pytest
 
+from ssconv_jax.common.config import ConfigError
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import (
     CONFIG_FILE,
@@ -57,3 +58,15 @@ def test_plot_log_draws_loss_and_evals_skipping_nulls(tmp_path):
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
     log.write_text(log_line({"step": 1, "loss": 0.0}))  # a zero loss: linear scale, no eval panel
     assert plot_log(log, tmp_path / "flat.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"train": {"steps": 3', "not valid JSON"),
+    ('{"meta": {}}', "no 'train' section"),
+    ('{"train": {"steps": -1}}', "TrainConfig.steps"),
+])
+def test_a_broken_config_json_is_named(tmp_path, text, message):
+    (tmp_path / CONFIG_FILE).write_text(text)
+    with pytest.raises(ConfigError, match=message) as info:
+        load_run_config(tmp_path)
+    assert str(tmp_path / CONFIG_FILE) in str(info.value)

@@ -8,6 +8,7 @@ naming the file; bad arguments raise ValueError naming the argument.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 
@@ -16,7 +17,17 @@ from PIL import Image
 
 from ssconv_jax.common.jsonio import jsonable, write_json
 from ssconv_jax.data.io.errors import DatasetFormatError
-from ssconv_jax.data.sample import check_choice, depth_to_points, read_json, read_png
+from ssconv_jax.data.sample import (
+    as_matrix,
+    check_choice,
+    check_depth_scale,
+    check_frame_sizes,
+    check_intrinsics,
+    check_png_chunks,
+    depth_to_points,
+    read_json,
+    read_png,
+)
 
 CLOUD_SUFFIXES = (".npy", ".npz", ".ply", ".xyz", ".txt")
 UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
@@ -284,24 +295,26 @@ def _ply_binary_vertices(data: bytes, offset: int, elements, endian: str, path: 
 def read_intrinsics(K) -> tuple[np.ndarray, float | None]:
     """(K (3, 3) float64, depth_scale or None) from a (3, 3) array, 9 numbers, or a JSON file:
     a BOP ``camera.json`` (fx, fy, cx, cy[, depth_scale]) or one ``scene_camera.json`` entry
-    (cam_K[, depth_scale])."""
+    (cam_K[, depth_scale]). fx, fy must be finite and > 0, cx, cy finite and depth_scale finite
+    and > 0; errors name the file and the key."""
     if isinstance(K, (str, os.PathLike)):
         path = os.fspath(K)
         cam = read_json(path)
         if not isinstance(cam, dict):
             raise DatasetFormatError(path, "camera JSON must be an object")
         if "cam_K" in cam:
-            mat = np.asarray(cam["cam_K"], dtype=np.float64)
+            mat = as_matrix(cam["cam_K"], (3, 3), path, "cam_K")
+            check_intrinsics(mat, path, "cam_K")
         elif all(key in cam for key in ("fx", "fy", "cx", "cy")):
+            for key in ("fx", "fy", "cx", "cy"):  # each checked on its own: the error names it
+                check_intrinsics(_with_entry(key, cam[key], path), path, "camera")
             mat = np.array([[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]],
                             [0.0, 0.0, 1.0]], dtype=np.float64)
         else:
             raise DatasetFormatError(path, f"camera JSON needs fx, fy, cx, cy or cam_K (keys: "
                                            f"{sorted(cam)[:8]})")
-        if mat.size != 9 or not np.all(np.isfinite(mat)):
-            raise DatasetFormatError(path, "intrinsics must be 9 finite numbers")
         scale = cam.get("depth_scale")
-        return mat.reshape(3, 3), None if scale is None else float(scale)
+        return mat, None if scale is None else check_depth_scale(scale, path, "camera")
     mat = np.asarray(K, dtype=np.float64)
     if mat.size != 9 or not np.all(np.isfinite(mat)):
         raise ValueError(f"K: expected a (3, 3) matrix, 9 numbers or a camera.json path, got "
@@ -310,6 +323,17 @@ def read_intrinsics(K) -> tuple[np.ndarray, float | None]:
     if not (mat[0, 0] > 0 and mat[1, 1] > 0):
         raise ValueError(f"K: focal lengths must be > 0, got fx={mat[0, 0]}, fy={mat[1, 1]}")
     return mat, None
+
+
+def _with_entry(key: str, value, path: str) -> np.ndarray:
+    """A (3, 3) matrix valid except for entry ``key`` (fx, fy, cx or cy) = ``value``, so that
+    :func:`check_intrinsics` judges that one entry."""
+    mat = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    index = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DatasetFormatError(path, f"camera: {key} must be a number, got {value!r}")
+    mat[index] = value
+    return mat
 
 
 def read_mask(path: str | os.PathLike, mask_value: int | None = None) -> np.ndarray:
@@ -321,8 +345,11 @@ def read_mask(path: str | os.PathLike, mask_value: int | None = None) -> np.ndar
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "mask image not found")
+    with open(path, "rb") as fh:
+        data = fh.read()
+    check_png_chunks(data, path)  # a flipped byte must not change the instance ids silently
     try:
-        with Image.open(path) as im:
+        with Image.open(io.BytesIO(data)) as im:
             arr = np.array(im)
     except Exception as exc:  # PIL raises several types for bad files
         raise DatasetFormatError(path, f"cannot read mask image: {exc}") from exc
@@ -357,29 +384,50 @@ def cloud_from_rgbd(rgb_path, depth_path, mask_path, K, depth_scale: float | Non
         raise ValueError(f"depth_scale: must be a positive number, got {depth_scale!r}")
     depth_path = os.fspath(depth_path)
     depth = read_png(depth_path, "depth")
+    sizes = {"depth": (depth_path, depth.shape)}
     if mask_path is None:
         mask = np.ones(depth.shape, bool)
         where = depth_path
     else:
         where = os.fspath(mask_path)
         mask = read_mask(where, mask_value)
-        if mask.shape != depth.shape:
-            raise DatasetFormatError(where, f"mask shape {mask.shape} differs from depth shape "
-                                            f"{depth.shape}")
+        sizes["mask"] = (where, mask.shape)
+    image = None
+    if rgb_path is not None:
+        rgb_path = os.fspath(rgb_path)
+        image = read_png(rgb_path, "rgb")
+        sizes["rgb"] = (rgb_path, image.shape[:2])
+    _check_sizes(sizes, _camera_size(K))
     pts, pix = depth_to_points(depth, mat, float(depth_scale), mask)
     if len(pts) == 0:
         what = "mask" if mask_value is None else f"mask value {mask_value}"
         raise DatasetFormatError(where, f"empty point cloud: the {what} selects no pixel with "
                                         "valid depth")
-    rgb = None
-    if rgb_path is not None:
-        rgb_path = os.fspath(rgb_path)
-        image = read_png(rgb_path, "rgb")
-        if image.shape[:2] != depth.shape:
-            raise DatasetFormatError(rgb_path, f"rgb shape {image.shape[:2]} differs from depth "
-                                               f"shape {depth.shape}")
-        rgb = image[pix[:, 0], pix[:, 1]].astype(np.float32) / 255.0
+    rgb = None if image is None else image[pix[:, 0], pix[:, 1]].astype(np.float32) / 255.0
     return pts, rgb
+
+
+def _camera_size(K) -> tuple[int, int] | None:
+    """(height, width) of a camera JSON that gives them (a BOP camera.json does), else None."""
+    if not isinstance(K, (str, os.PathLike)):
+        return None
+    cam = read_json(os.fspath(K))
+    h, w = cam.get("height"), cam.get("width")
+    if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (h, w)):
+        return h, w
+    return None
+
+
+def _check_sizes(sizes: dict[str, tuple[str, tuple]], camera: tuple[int, int] | None) -> None:
+    """Images of one frame must share one size. The error names the file that is wrong: the
+    one that differs from the camera's width and height when the camera JSON gives them, else
+    as :func:`~ssconv_jax.data.sample.check_frame_sizes` decides."""
+    if camera is not None:
+        for kind, (path, shape) in sizes.items():
+            if tuple(shape[:2]) != camera:
+                raise DatasetFormatError(path, f"{kind} image size {tuple(shape[:2])} differs "
+                                               f"from the camera's (height, width) {camera}")
+    check_frame_sizes(sizes)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -28,6 +28,8 @@ from ssconv_jax.data.sample import (
     ObjectSample,
     as_matrix,
     check_choice,
+    check_depth_scale,
+    check_intrinsics,
     check_rotation,
     int_keyed,
     make_sample,
@@ -106,10 +108,8 @@ def read_scene_camera(path: str) -> dict[int, tuple[np.ndarray, float]]:
         if not isinstance(e, dict) or "cam_K" not in e:
             raise DatasetFormatError(path, f"image {im_id}: missing key 'cam_K'")
         K = as_matrix(e["cam_K"], (3, 3), path, f"image {im_id}: cam_K")
-        scale = float(e.get("depth_scale", 1.0))
-        if not scale > 0:
-            raise DatasetFormatError(path, f"image {im_id}: depth_scale must be > 0")
-        out[im_id] = (K, scale)
+        check_intrinsics(K, path, f"image {im_id}: cam_K")
+        out[im_id] = (K, check_depth_scale(e.get("depth_scale", 1.0), path, f"image {im_id}"))
     return out
 
 
@@ -238,7 +238,8 @@ class BopDataset(ObjectDataset):
         mask = read_png(mpath, "mask")
         K, scale = self.camera(a.scene_id, a.im_id)
         return make_sample(rgb, depth, mask, K, scale, a.R, a.t, self.model(a.obj_id),
-                           a.scene_id, a.im_id, a.gt_id, mpath)
+                           a.scene_id, a.im_id, a.gt_id, mpath, rgb_path=paths["rgb"],
+                           depth_path=paths["depth"])
 
 
 def _visib(info: dict, im_id: int, gt_id: int, sdir: str) -> float:

@@ -26,6 +26,8 @@ from ssconv_jax.data.sample import (
     ObjectSample,
     as_matrix,
     check_choice,
+    check_depth_scale,
+    check_intrinsics,
     check_rotation,
     int_keyed,
     make_sample,
@@ -133,10 +135,8 @@ class LinemodDataset(ObjectDataset):
         if not isinstance(e, dict) or "cam_K" not in e:
             raise DatasetFormatError(path, f"frame {frame}: missing key 'cam_K'")
         K = as_matrix(e["cam_K"], (3, 3), path, f"frame {frame}: cam_K")
-        scale = float(e.get("depth_scale", 1.0))
-        if not scale > 0:
-            raise DatasetFormatError(path, f"frame {frame}: depth_scale must be > 0")
-        return K, scale
+        check_intrinsics(K, path, f"frame {frame}: cam_K")
+        return K, check_depth_scale(e.get("depth_scale", 1.0), path, f"frame {frame}")
 
     def folder(self, obj_id: int) -> str:
         return os.path.join(self.root, "data", f"{int(obj_id):02d}")
@@ -164,12 +164,13 @@ class LinemodDataset(ObjectDataset):
     def __getitem__(self, i: int) -> ObjectSample:
         obj_id, frame, gt_id = self.index[i]
         folder = self.folder(obj_id)
-        rgb = read_png(os.path.join(folder, "rgb", f"{frame:04d}.png"), "rgb")
-        depth = read_png(os.path.join(folder, "depth", f"{frame:04d}.png"), "depth")
+        rgb_path = os.path.join(folder, "rgb", f"{frame:04d}.png")
+        depth_path = os.path.join(folder, "depth", f"{frame:04d}.png")
+        rgb, depth = read_png(rgb_path, "rgb"), read_png(depth_path, "depth")
         mpath = self.mask_path(obj_id, frame)
         mask = read_png(mpath, "mask")
         R, t, _ = self._gt[obj_id][frame]
         K, scale = self._cam[obj_id][frame]
         return make_sample(rgb, depth, mask, K, scale, R, t, self.model(obj_id), obj_id, frame,
-                           gt_id, mpath)
+                           gt_id, mpath, rgb_path=rgb_path, depth_path=depth_path)
 

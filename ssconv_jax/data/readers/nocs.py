@@ -23,6 +23,8 @@ Every malformed file raises :class:`DatasetFormatError` naming the file.
 from __future__ import annotations
 
 import glob
+import io
+import math
 import os
 import pickle
 import re
@@ -34,7 +36,15 @@ from PIL import Image
 
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.io.errors import DatasetFormatError
-from ssconv_jax.data.sample import EmptySampleError, as_matrix, check_choice, read_json
+from ssconv_jax.data.sample import (
+    EmptySampleError,
+    as_matrix,
+    check_choice,
+    check_frame_sizes,
+    check_intrinsics,
+    check_png_chunks,
+    read_json,
+)
 
 #: class names by NOCS class id (0 = background / distractor)
 NOCS_CLASSES = ("BG", "bottle", "bowl", "camera", "can", "laptop", "mug")
@@ -137,8 +147,11 @@ def _read_image(path: str, what: str) -> np.ndarray:
 
     if not os.path.isfile(path):
         raise DatasetFormatError(path, f"{what} image not found")
+    with open(path, "rb") as fh:
+        data = fh.read()
+    check_png_chunks(data, path)  # PIL does not check the image data's checksums
     try:
-        with Image.open(path) as im:
+        with Image.open(io.BytesIO(data)) as im:
             return np.array(im)
     except Exception as exc:  # PIL raises several types for bad files
         raise DatasetFormatError(path, f"cannot read {what} image: {exc}") from exc
@@ -154,6 +167,10 @@ def decode_depth(raw: np.ndarray, path: str | None = None) -> np.ndarray:
     if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.integer):
         raise DatasetFormatError(path, f"expected a single-channel integer or 3-channel depth "
                                        f"image, got {raw.shape} {raw.dtype}")
+    if raw.dtype.itemsize < 2:  # a visualisation, or saved at the wrong bit depth
+        raise DatasetFormatError(path, f"8-bit single-channel depth image ({raw.dtype}): depth "
+                                       "must be a 16-bit PNG (or 3-channel encoded); 8 bits "
+                                       "cannot hold millimetres")
     if raw.min(initial=0) < 0 or raw.max(initial=0) > 65535:
         raise DatasetFormatError(path, "depth values outside the uint16 range")
     return raw.astype(np.uint16)
@@ -234,12 +251,12 @@ def read_gt_json(path: str, instances: Sequence[NocsInstance] | None = None) -> 
     RTs = as_matrix(d["RTs"], (n, 4, 4), path, "RTs")
     scales = as_matrix(d["scales"], (n, 3), path, "scales")
     visib = as_matrix(d["visib_fract"], (n,), path, "visib_fract")
-    K = as_matrix(d["intrinsics"], (3, 3), path, "intrinsics")
+    K = check_intrinsics(as_matrix(d["intrinsics"], (3, 3), path, "intrinsics"), path, "intrinsics")
     if not all(isinstance(v, bool) for v in d["handle_visible"]):
         raise DatasetFormatError(path, "handle_visible: expected a list of booleans")
     unit = d.get("depth_unit_m", 0.001)
-    if not isinstance(unit, (int, float)) or not unit > 0:
-        raise DatasetFormatError(path, f"depth_unit_m: expected a positive number, got {unit!r}")
+    if isinstance(unit, bool) or not isinstance(unit, (int, float)) or not 0 < unit < math.inf:
+        raise DatasetFormatError(path, f"depth_unit_m: expected a finite number > 0, got {unit!r}")
     if n and not np.allclose(RTs[:, 3], [0.0, 0.0, 0.0, 1.0]):
         raise DatasetFormatError(path, "RTs: last row of every sRT must be (0, 0, 0, 1)")
     gt = NocsGT(inst_ids=inst_ids, class_ids=class_ids,
@@ -302,10 +319,11 @@ def read_frame(prefix, intrinsics=None, source: str | None = None) -> NocsFrame:
     coord_path = prefix + "_coord.png"
     coord = decode_coord(_read_image(coord_path, "coord"), coord_path) \
         if os.path.isfile(coord_path) else None
-    for path, arr in ((depth_path, depth), (mask_path, mask), (coord_path, coord)):
-        if arr is not None and arr.shape[:2] != hw:
-            raise DatasetFormatError(path, f"size {arr.shape[:2]} differs from the color image "
-                                           f"{hw}")
+    sizes = {"color": (color_path, hw), "depth": (depth_path, depth.shape),
+             "mask": (mask_path, mask.shape)}
+    if coord is not None:
+        sizes["coord"] = (coord_path, coord.shape)
+    check_frame_sizes(sizes)  # the error names the image whose size the others do not share
     ids = set(np.unique(mask).tolist()) - {MASK_BACKGROUND}
     unknown = sorted(ids - {i.inst_id for i in instances})
     if unknown:

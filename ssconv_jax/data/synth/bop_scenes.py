@@ -22,9 +22,14 @@ from tqdm import tqdm
 
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.synth import render as rd
-from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object, object_library, write_models
+from ssconv_jax.data.synth.meshes import (
+    SYNTH_OBJECT_IDS,
+    get_object,
+    object_library,
+    write_models,
+)
 from ssconv_jax.data.synth.poses import random_rotation, sample_pose
-from ssconv_jax.data.synth.scene_parts import lerp_weights, random_primitive, save_png
+from ssconv_jax.data.synth.scene_parts import check_same_camera, lerp_weights, random_primitive, save_png
 from ssconv_jax.data.synth.seeding import SPLIT_CODE, SPLITS
 
 
@@ -254,7 +259,10 @@ def generate_bop_dataset(
     """Render and write a synthetic dataset in the BOP layout.
 
     Args:
-        out_dir: dataset root (created; existing files of the same names are overwritten).
+        out_dir: dataset root (created). A root that already holds a dataset is added to: the
+            frames of the objects written now replace theirs, ``models_info.json`` keeps the
+            other objects' entries; an object id that already stands for another model, or a
+            ``camera.json`` of another camera, is refused before anything is written.
         n_train, n_test: frames **per object** in the ``train`` and ``test`` splits.
         objects: object ids of :mod:`ssconv_jax.data.synth.meshes` (default: all).
         seed: dataset seed; the same seed gives byte-identical annotations and images.
@@ -277,11 +285,12 @@ def generate_bop_dataset(
     else:
         camera = replace(camera, depth_scale=float(depth_scale))
     out_dir = os.fspath(out_dir)
-    write_models(os.path.join(out_dir, "models"), models)
-    write_json(os.path.join(out_dir, "camera.json"), {
-        "cx": float(camera.K[0, 2]), "cy": float(camera.K[1, 2]),
-        "depth_scale": camera.depth_scale, "fx": float(camera.K[0, 0]),
-        "fy": float(camera.K[1, 1]), "height": camera.height, "width": camera.width}, indent=1)
+    camera_json = {"cx": float(camera.K[0, 2]), "cy": float(camera.K[1, 2]),
+                   "depth_scale": camera.depth_scale, "fx": float(camera.K[0, 0]),
+                   "fy": float(camera.K[1, 1]), "height": camera.height, "width": camera.width}
+    check_same_camera(os.path.join(out_dir, "camera.json"), camera_json)
+    write_models(os.path.join(out_dir, "models"), models)  # merged with the models already there
+    write_json(os.path.join(out_dir, "camera.json"), camera_json, indent=1)
 
     counts = {"train": int(n_train), "test": int(n_test)}
     jobs = []

@@ -23,6 +23,8 @@ from trimesh.remesh import subdivide_to_size
 from trimesh.transformations import rotation_matrix
 
 from ssconv_jax.common.jsonio import write_json
+from ssconv_jax.data.io.errors import DatasetFormatError
+from ssconv_jax.data.sample import read_json
 
 #: Longest edge of a library mesh, metres.
 MAX_EDGE = 0.01
@@ -388,14 +390,63 @@ def object_library(obj_ids=None) -> dict[int, ObjectModel]:
 
 
 def write_models(models_dir: str | os.PathLike, models: dict[int, ObjectModel]) -> None:
-    """Write ``obj_XXXXXX.ply`` (millimetres, vertex colours) and ``models_info.json``."""
+    """Write ``obj_XXXXXX.ply`` (millimetres, vertex colours) and ``models_info.json``.
+
+    A ``models_dir`` that already holds models (an earlier ``synth`` into the same dataset
+    root) is merged into: the entries of the other objects are kept, so the scenes written
+    earlier stay readable. An id that already stands for another object (its entry differs, or
+    its PLY exists without an entry) is refused before anything is written: overwriting it would
+    silently change what the older scenes show.
+
+    Raises:
+      DatasetFormatError naming the file: an existing ``models_info.json`` that cannot be read,
+      or an id that would change meaning.
+    """
+    models_dir = os.fspath(models_dir)
+    info_path = os.path.join(models_dir, "models_info.json")
+    info = existing_models_info(info_path)
+    new = {str(obj_id): model.models_info() for obj_id, model in models.items()}
+    for key, entry in new.items():
+        ply = os.path.join(models_dir, f"obj_{int(key):06d}.ply")
+        if key in info and not same_entry(info[key], entry):
+            raise DatasetFormatError(info_path, f"object {key} is already another object "
+                                                f"(diameter {info[key].get('diameter')!r} mm, "
+                                                f"this one {entry['diameter']:.6g} mm); writing it "
+                                                "would change the scenes written earlier: use "
+                                                "another dataset root")
+        if key not in info and os.path.exists(ply):
+            raise DatasetFormatError(ply, f"exists, but {info_path} has no entry for object {key}; "
+                                          "not overwritten: use another dataset root")
     os.makedirs(models_dir, exist_ok=True)
-    info = {}
     for obj_id, model in sorted(models.items()):
         mesh = model.mesh
         mesh.vertices = mesh.vertices * 1000.0
         data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=True)
         with open(os.path.join(models_dir, f"obj_{obj_id:06d}.ply"), "wb") as fh:
             fh.write(data)
-        info[str(obj_id)] = model.models_info()
-    write_json(os.path.join(models_dir, "models_info.json"), info, indent=2)
+    info.update(new)
+    write_json(info_path, {k: info[k] for k in sorted(info, key=int)}, indent=2)
+
+
+def existing_models_info(path: str) -> dict[str, dict]:
+    """The entries of an existing ``models_info.json`` ({} when there is none), checked enough
+    to merge into (a mapping of integer keys to objects)."""
+    if not os.path.exists(path):
+        return {}
+    info = read_json(path)
+    if not isinstance(info, dict) or not all(
+            isinstance(v, dict) and k.strip().isdigit() for k, v in info.items()):
+        raise DatasetFormatError(path, "not a models_info.json (a mapping of object ids to "
+                                       "entries); cannot merge new objects into it")
+    return {str(int(k)): v for k, v in info.items()}
+
+
+def same_entry(a, b, rtol: float = 1e-6) -> bool:
+    """Whether two JSON values agree (numbers to ``rtol``, relative to the larger magnitude)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_entry(a[k], b[k], rtol) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same_entry(x, y, rtol) for x, y in zip(a, b, strict=True))
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b)):
+        return abs(a - b) <= rtol * max(abs(a), abs(b), 1.0)
+    return a == b

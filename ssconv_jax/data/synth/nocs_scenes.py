@@ -53,7 +53,13 @@ from ssconv_jax.data.synth import render as rd
 from ssconv_jax.data.synth.category_meshes import CategoryModel, category_model
 from ssconv_jax.data.synth.poses import look_at_rotation, rotation_z
 from ssconv_jax.data.synth.raycast import resolve_backend
-from ssconv_jax.data.synth.scene_parts import lerp_weights, random_primitive, save_png
+from ssconv_jax.data.synth.scene_parts import (
+    check_files_unchanged,
+    earlier_runs,
+    lerp_weights,
+    random_primitive,
+    save_png,
+)
 from ssconv_jax.data.synth.seeding import SPLIT_CODE, SPLITS
 
 # stream tags right after the seed: SeedSequence ignores trailing zero words, so [s, 0, i] and
@@ -490,7 +496,10 @@ def generate_nocs_dataset(
 
     Args:
         out_dir: dataset root; writes ``real/{train,test}/scene_<N>/``,
-            ``obj_models/real_{train,test}/<model>.obj`` and ``synth_info.json``.
+            ``obj_models/real_{train,test}/<model>.obj`` and ``synth_info.json`` (which keeps
+            the records of earlier runs into the same root under ``earlier_runs``). A model
+            file that exists with another shape (another seed) is refused before anything is
+            written.
         n_train_scenes, n_test_scenes: videos per split; frames_per_scene: frames per video.
         seed: the same seed and config give byte-identical files (``synth_info.json`` aside,
             which records timings).
@@ -523,18 +532,21 @@ def generate_nocs_dataset(
     resolve_backend(backend)  # fail early on a bad backend
     out_dir = os.fspath(out_dir)
     scenes = {"train": n_train_scenes, "test": n_test_scenes}
-    models = {}
+    models, model_files = {}, {}
     for split in SPLITS:
         n_models = config.train_models if split == "train" else config.test_models
         mdir = os.path.join(out_dir, "obj_models", f"real_{split}")
-        os.makedirs(mdir, exist_ok=True)
         models[split] = []
         for c in NOCS_CLASS_IDS:
             for k in range(n_models):
                 m = category_model(c, split, k, int(seed))
-                with open(os.path.join(mdir, m.name + ".obj"), "w") as fh:
-                    fh.write(m.to_obj())
+                model_files[os.path.join(mdir, m.name + ".obj")] = m.to_obj()
                 models[split].append(m.name)
+    check_files_unchanged(model_files)  # before anything is written
+    for path, text in model_files.items():
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as fh:
+            fh.write(text)
 
     jobs = []
     chunk = 10  # frames per job: keeps the progress bar moving and the workers balanced
@@ -576,9 +588,11 @@ def generate_nocs_dataset(
         "seconds": seconds,
         "frames_per_second": total / seconds if seconds > 0 else float("inf"),
     }
-    write_json(os.path.join(out_dir, "synth_info.json"), {
+    info_path = os.path.join(out_dir, "synth_info.json")
+    write_json(info_path, {
         "generator": "ssconv_jax.data.synth.nocs_scenes.generate_nocs_dataset",
         "seed": int(seed), "config": dataclasses.asdict(config),
         "image_size": [camera.width, camera.height], "intrinsics": camera.K.tolist(),
-        "frames_per_scene": frames_per_scene, "workers": workers, **summary}, indent=1)
+        "frames_per_scene": frames_per_scene, "workers": workers, **summary,
+        "earlier_runs": earlier_runs(info_path)}, indent=1)
     return summary

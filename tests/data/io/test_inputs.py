@@ -270,8 +270,19 @@ def test_cloud_from_rgbd_lies_on_the_posed_boxes(foreign, foreign_mm10, tmp_path
 def test_cloud_from_rgbd_errors(foreign, tmp_path):
     rgb_p, depth_p, mask_p = frame_paths(foreign, 0, 0)
     Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
-    with pytest.raises(DatasetFormatError, match="small.png: mask shape"):
+    # the wrong-size image is named, whichever of the three it is
+    with pytest.raises(DatasetFormatError, match="small.png: mask image size"):
         cloud_from_rgbd(rgb_p, depth_p, tmp_path / "small.png", foreign.K)
+    with pytest.raises(DatasetFormatError, match="small.png: rgb image size"):
+        cloud_from_rgbd(tmp_path / "small.png", depth_p, mask_p, foreign.K)
+    Image.fromarray(np.zeros((10, 10), np.uint16)).save(tmp_path / "small_depth.png")
+    with pytest.raises(DatasetFormatError, match="small_depth.png: depth image size"):
+        cloud_from_rgbd(rgb_p, tmp_path / "small_depth.png", mask_p, foreign.K)
+    with pytest.raises(DatasetFormatError, match="mask image size .* depth image .*small_depth.png"):
+        cloud_from_rgbd(None, tmp_path / "small_depth.png", mask_p, foreign.K)  # two: both named
+    Image.fromarray(np.zeros(foreign.size[::-1], np.uint8)).save(tmp_path / "depth8.png")
+    with pytest.raises(DatasetFormatError, match="depth8.png: 8-bit depth image"):
+        cloud_from_rgbd(rgb_p, tmp_path / "depth8.png", mask_p, foreign.K)
     with pytest.raises(DatasetFormatError, match="missing.png: mask image not found"):
         cloud_from_rgbd(rgb_p, depth_p, tmp_path / "missing.png", foreign.K)
     with pytest.raises(ValueError, match="K: expected"):
@@ -281,6 +292,37 @@ def test_cloud_from_rgbd_errors(foreign, tmp_path):
     (tmp_path / "cam.json").write_text(json.dumps({"fx": 1.0}))
     with pytest.raises(DatasetFormatError, match="cam.json: camera JSON needs"):
         cloud_from_rgbd(rgb_p, depth_p, mask_p, tmp_path / "cam.json")
+
+
+@pytest.mark.parametrize("key, value, text", [
+    ("fx", 0.0, "fx must be a finite number > 0, got 0.0"), ("fy", -5.0, "fy must be"),
+    ("cx", float("nan"), "cx must be a finite number"), ("fx", "abc", "fx must be a number"),
+    ("depth_scale", 0, "depth_scale must be a finite number > 0"),
+])
+def test_camera_json_entries_are_checked(foreign, tmp_path, key, value, text):
+    rgb_p, depth_p, mask_p = frame_paths(foreign, 0, 0)
+    K = foreign.K
+    cam = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0, key: value}
+    (tmp_path / "camera.json").write_text(json.dumps(cam))
+    with pytest.raises(DatasetFormatError, match=f"camera.json: camera: {text}"):
+        cloud_from_rgbd(rgb_p, depth_p, mask_p, tmp_path / "camera.json")
+    (tmp_path / "cam_k.json").write_text(json.dumps({"cam_K": [0, 0, 1, 0, 1, 1, 0, 0, 1]}))
+    with pytest.raises(DatasetFormatError, match="cam_k.json: cam_K: fx must be"):
+        cloud_from_rgbd(rgb_p, depth_p, mask_p, tmp_path / "cam_k.json")
+
+
+def test_camera_size_names_the_wrong_image(foreign, tmp_path):
+    """A camera.json with width and height decides which image is wrong, even with two."""
+    rgb_p, depth_p, mask_p = frame_paths(foreign, 0, 0)
+    K = foreign.K
+    w, h = foreign.size
+    cam = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": w, "height": h}
+    (tmp_path / "camera.json").write_text(json.dumps(cam))
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
+    with pytest.raises(DatasetFormatError, match="small.png: mask image size .* camera's"):
+        cloud_from_rgbd(None, depth_p, tmp_path / "small.png", tmp_path / "camera.json")
+    pts, _ = cloud_from_rgbd(rgb_p, depth_p, mask_p, tmp_path / "camera.json")
+    assert len(pts) > 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from conftest import (
     fixture_pose,
     write_png,
 )
+from PIL import Image
 
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.readers.bop import BopDataset, has_symmetry
@@ -161,10 +162,53 @@ def test_missing_and_corrupt_images(bop_fixture):
     _expect(d, lambda: ds[0], text="single-channel")
 
 
-def test_mask_shape_mismatch(bop_fixture):
+@pytest.mark.parametrize("folder, name, array", [
+    ("mask_visib", "000000_000000.png", np.full((30, 40), 255, np.uint8)),
+    ("depth", "000000.png", np.full((30, 40), 7000, np.uint16)),
+    ("rgb", "000000.png", np.zeros((30, 40, 3), np.uint8)),
+])
+def test_image_size_mismatch_names_the_wrong_image(bop_fixture, folder, name, array):
+    p = os.path.join(bop_fixture, SCENE, folder, name)
+    write_png(p, array)
+    _expect(p, lambda: BopDataset(bop_fixture, "test")[0], text="(30, 40) differs from the frame")
+
+
+@pytest.mark.parametrize("K, text", [
+    ([0.0, 0, 40, 0, 152, 30, 0, 0, 1], "image 1: cam_K: fx must be a finite number > 0, got 0.0"),
+    ([150.0, 0, 40, 0, -1, 30, 0, 0, 1], "fy must be"),
+])
+def test_camera_intrinsics_are_checked(bop_fixture, K, text):
+    p = os.path.join(bop_fixture, SCENE, "scene_camera.json")
+    _edit_json(p, lambda d: d["1"].update(cam_K=K))
+    _expect(p, lambda: BopDataset(bop_fixture, "test"), text=text)
+    _edit_json(p, lambda d: d["1"].update(cam_K=K_FIX.ravel().tolist(), depth_scale="abc"))
+    _expect(p, lambda: BopDataset(bop_fixture, "test"), text="image 1: depth_scale must be a number")
+
+
+def test_8bit_depth_and_16bit_colour_are_refused(bop_fixture):
+    d = os.path.join(bop_fixture, SCENE, "depth", "000000.png")
+    write_png(d, np.full((60, 80), 70, np.uint8))  # an 8-bit depth image is no millimetres
+    _expect(d, lambda: BopDataset(bop_fixture, "test")[0], text="8-bit depth image")
+    c = os.path.join(bop_fixture, SCENE, "rgb", "000001.png")
+    write_png(c, np.full((60, 80), 300, np.uint16))  # would wrap around to 44
+    _expect(c, lambda: BopDataset(bop_fixture, "test")[2], text="8-bit colour image")
+
+
+def test_a_flipped_png_byte_is_an_error(bop_fixture):
+    """PIL does not check the image data's checksums: a flipped byte must not decode silently."""
+    d = os.path.join(bop_fixture, SCENE, "depth", "000000.png")
+    data = bytearray(open(d, "rb").read())
+    data[len(data) // 2] ^= 0x01
+    open(d, "wb").write(bytes(data))
+    _expect(d, lambda: BopDataset(bop_fixture, "test")[0], text="corrupt PNG")
+
+
+def test_one_bit_masks_read_as_masks(bop_fixture):
     p = os.path.join(bop_fixture, SCENE, "mask_visib", "000000_000000.png")
-    write_png(p, np.full((30, 40), 255, np.uint8))
-    _expect(p, lambda: BopDataset(bop_fixture, "test")[0], text="differs from depth")
+    before = BopDataset(bop_fixture, "test")[0]
+    Image.fromarray(np.array(Image.open(p)) > 127).save(p)
+    assert Image.open(p).mode == "1"
+    np.testing.assert_array_equal(BopDataset(bop_fixture, "test")[0].points, before.points)
 
 
 def test_bad_arguments(bop_fixture):

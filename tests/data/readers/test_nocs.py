@@ -333,6 +333,23 @@ def test_errors(nocs_root, tmp_path):
     np.testing.assert_allclose(read_frame(dst, intrinsics=K).K, K)
 
 
+def test_wrong_images_are_named(nocs_root):
+    root, written = nocs_root
+    prefix = str(root / "real" / "test" / "scene_2" / "0000")
+    png(prefix + "_color.png", written[prefix]["color"][:-3])  # the colour image is the odd one
+    with pytest.raises(DatasetFormatError, match=r"0000_color.png: color image size"):
+        read_frame(prefix)
+    prefix = str(root / "real" / "test" / "scene_2" / "0001")
+    png(prefix + "_depth.png", (written[prefix]["depth"] // 256).astype(np.uint8))
+    with pytest.raises(DatasetFormatError, match=r"0001_depth.png: 8-bit single-channel depth"):
+        read_frame(prefix)
+    prefix = str(root / "real" / "test" / "scene_10" / "0000")
+    with open(prefix + "_gt.json", "w") as fh:
+        json.dump(dict(written[prefix]["gt"], intrinsics=[[0, 0, 40], [0, 500, 30], [0, 0, 1]]), fh)
+    with pytest.raises(DatasetFormatError, match=r"0000_gt.json: intrinsics: fx must be"):
+        read_frame(prefix)
+
+
 def test_class_table_and_symmetry_rule():
     assert NOCS_CLASS_IDS == tuple(range(1, len(NOCS_CLASSES)))  # every class but background
     symmetric = {NOCS_CLASSES[c] for c in NOCS_CLASS_IDS if is_nocs_symmetric(c)}

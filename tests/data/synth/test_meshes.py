@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.synth import meshes
 
 LIB = meshes.object_library()
@@ -99,3 +100,32 @@ def test_write_models_bop_fields(tmp_path):
     np.testing.assert_allclose(info["1"]["diameter"], models[1].diameter * 1000.0)
     np.testing.assert_allclose(info["1"]["min_z"], models[1].vertices[:, 2].min() * 1000.0)
     assert mesh.visual.vertex_colors.shape[0] == len(models[1].vertices)
+
+
+def test_write_models_merges_into_an_existing_folder(tmp_path):
+    meshes.write_models(tmp_path, meshes.object_library([1]))
+    first = (tmp_path / "obj_000001.ply").read_bytes()
+    meshes.write_models(tmp_path, meshes.object_library([2]))
+    info = json.loads((tmp_path / "models_info.json").read_text())
+    assert sorted(info) == ["1", "2"]  # the earlier object is kept
+    assert (tmp_path / "obj_000001.ply").read_bytes() == first
+    meshes.write_models(tmp_path, meshes.object_library([1]))  # the same object again: fine
+
+
+def test_write_models_refuses_to_change_what_an_id_means(tmp_path):
+    meshes.write_models(tmp_path, meshes.object_library([1]))
+    info_path = tmp_path / "models_info.json"
+    info = json.loads(info_path.read_text())
+    info["1"]["diameter"] *= 2  # as if object 1 of this root were another model
+    info_path.write_text(json.dumps(info))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    with pytest.raises(DatasetFormatError, match="object 1 is already another object"):
+        meshes.write_models(tmp_path, meshes.object_library([1, 2]))
+    (tmp_path / "obj_000003.ply").write_bytes(b"a foreign model")
+    with pytest.raises(DatasetFormatError, match="obj_000003.ply: exists, but"):
+        meshes.write_models(tmp_path, meshes.object_library([3]))
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert after == {**before, "obj_000003.ply": b"a foreign model"}  # nothing written
+    info_path.write_text("[1, 2]")
+    with pytest.raises(DatasetFormatError, match="cannot merge"):
+        meshes.write_models(tmp_path, meshes.object_library([2]))

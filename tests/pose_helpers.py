@@ -20,7 +20,8 @@ _ENCODER_KEYS = {f.name for f in __import__("dataclasses").fields(EncoderConfig)
 
 
 def nested(two_stage: bool = True, head: str | None = None, head_hidden=None, steer_levels=None,
-           n_iter=None, steer_capacities=None, dilate_capacities=None, **kw) -> dict:
+           n_iter=None, steer_capacities=None, dilate_capacities=None, steer_head=None,
+           **kw) -> dict:
     """Flat test shorthands -> the composed config's dict (encoder / head / steering parts)."""
     enc = {k: kw.pop(k) for k in list(kw) if k in _ENCODER_KEYS}
     d = dict(kw, encoder=enc)
@@ -28,6 +29,8 @@ def nested(two_stage: bool = True, head: str | None = None, head_hidden=None, st
     steer = {k: v for k, v in (("levels", steer_levels), ("n_iter", n_iter),
                                ("capacities", steer_capacities),
                                ("dilate_capacities", dilate_capacities)) if v is not None}
+    if steer_head is not None:
+        steer["head"] = {"kind": steer_head, "hidden": (16,) if steer_head == "mlp" else None}
     d["steering"] = steer if two_stage else None
     return d
 
@@ -59,7 +62,12 @@ def batch_of(clouds, obj_index):
 def tiny_net(head: str = "equivariant", two_stage: bool = True):
     """(net, variables, jitted eval apply) shared by the tests of one worker."""
     hidden = (16,) if head == "mlp" else ("8x0e + 4x1o",)
-    cfg = tiny_config(head=head, two_stage=two_stage, head_hidden=hidden)
+    return net_of(tiny_config(head=head, two_stage=two_stage, head_hidden=hidden))
+
+
+@functools.lru_cache(maxsize=None)
+def net_of(cfg: InstancePoseConfig):
+    """(net, variables, jitted eval apply) of a config, initialised on two surface clouds."""
     net = InstancePoseNet(cfg)
     args = batch_of([surface_cloud(0), surface_cloud(1)], [0, 1])
     variables = jax.jit(lambda k: net.init({"params": k, "dropout": k}, *args, train=False))(

@@ -38,7 +38,8 @@ class VoxelGrid(NamedTuple):
     st: the SparseTensor (capacity rows, features = mean of the points in each voxel).
     point_row: (N,) int32 row of each point's voxel, or -1 (invalid / outside the grid).
     origin: (3,) grid origin, metres.
-    n_dropped: () int32 valid points that fell outside the grid (counted, never silent).
+    n_dropped: () int32 valid points that fell outside the grid or had a non-finite coordinate
+        (counted, never silent).
     """
 
     st: SparseTensor
@@ -60,7 +61,9 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
 
     Args:
         points: (N, 3) metres. features: (N, C) per-point features, averaged per voxel.
-        valid: (N,) bool; invalid points are ignored (padding of fixed-size clouds).
+        valid: (N,) bool; invalid points are ignored (padding of fixed-size clouds). Valid points
+            with a NaN / inf coordinate are dropped and counted in ``n_dropped`` (they neither
+            move the centroid nor collapse the cloud).
         voxel_size: metres (static float). spatial_shape: static grid shape.
         center: (3,) the point mapped to the grid centre (default: centroid of the valid points).
         capacity: row capacity (default N, which can never overflow). A smaller one sets the
@@ -85,13 +88,16 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
     shape = tuple(int(s) for s in spatial_shape)
     cap = n if capacity is None else int(capacity)
     valid = jnp.asarray(valid, bool)
+    finite = jnp.all(jnp.isfinite(points), axis=-1)
+    points = jnp.where(finite[:, None], points, 0.0)
+    usable = valid & finite
     if center is None:
-        w = valid.astype(points.dtype)
+        w = usable.astype(points.dtype)
         center = jnp.sum(points * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
     origin = center - 0.5 * jnp.asarray(shape, points.dtype) * voxel_size
     idx = jnp.floor((points - origin) / voxel_size).astype(jnp.int32)
     inside = jnp.all((idx >= 0) & (idx < jnp.asarray(shape)), axis=-1)
-    ok = valid & inside
+    ok = usable & inside
     keys = encode_keys(idx, ok, shape)  # the rulebooks' int32 keys
     order = jnp.argsort(keys)
     sk = keys[order]
@@ -109,7 +115,7 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
     row_sorted = jnp.where(seg < cap, seg, -1).astype(jnp.int32)
     point_row = jnp.zeros((n,), jnp.int32).at[order].set(row_sorted)
     st = SparseTensor(coords, feats, mask, n_sites > cap, irreps, shape)
-    n_dropped = jnp.sum(valid & ~inside).astype(jnp.int32)
+    n_dropped = jnp.sum(valid & ~ok).astype(jnp.int32)
     return VoxelGrid(st, point_row, origin, n_dropped)
 
 

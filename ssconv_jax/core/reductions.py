@@ -18,10 +18,12 @@ def masked_mean(x, valid, axis=None):
       axis: axes of ``valid``'s dimensions to reduce (None: all of them). Trailing dimensions of
         ``x`` beyond ``valid.ndim`` are kept.
 
-    Returns the masked mean; 0 where no entry is valid (never NaN).
+    Returns the masked mean; 0 where no entry is valid (never NaN). Masked-out entries are
+    never read, so garbage there (NaN of a dropped point) reaches neither the value nor the
+    gradient.
     """
     x = jnp.asarray(x)
     w = jnp.asarray(valid).astype(x.dtype)
     w = w.reshape(w.shape + (1,) * (x.ndim - w.ndim))
     axes = tuple(range(jnp.ndim(valid))) if axis is None else axis
-    return jnp.sum(x * w, axis=axes) / jnp.maximum(jnp.sum(w, axis=axes), 1.0)
+    return jnp.sum(jnp.where(w > 0, x, 0) * w, axis=axes) / jnp.maximum(jnp.sum(w, axis=axes), 1.0)

@@ -104,13 +104,15 @@ class Backbone(nn.Module):
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
     dropout: float = 0.015
+    dropout_per: str = "site"
     parity: bool = False
     dataflow: str = DEFAULT_DATAFLOW
     momentum: float = 0.99
 
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
-        return SSConvNet(self.spec.stage_irreps(), dropout=self.dropout, parity=self.parity,
+        return SSConvNet(self.spec.stage_irreps(), dropout=self.dropout,
+                         dropout_per=self.dropout_per, parity=self.parity,
                          pool_last=self.spec.pool_last, level_capacities=self.level_capacities,
                          pair_capacity=self.pair_capacity, dataflow=self.dataflow,
                          momentum=self.momentum, residual=self.spec.residual, name="net")(st, train=train)

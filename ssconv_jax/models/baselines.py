@@ -156,6 +156,7 @@ class _DenseBlock(nn.Module):
     _: dataclasses.KW_ONLY
     steerable: bool
     dropout: float
+    dropout_per: str = "site"
     momentum: float
     masked: bool
 
@@ -174,7 +175,7 @@ class _DenseBlock(nn.Module):
         f = gate(x.features, irreps_out) if self.steerable else jax.nn.relu(x.features)
         x = x.with_features(f, irreps_out)
         if self.dropout > 0:
-            x = FieldDropout(self.dropout, name="dropout")(x, deterministic=not train)
+            x = FieldDropout(self.dropout, per=self.dropout_per, name="dropout")(x, deterministic=not train)
         return x.features.reshape(grid.shape[:4] + (irreps_out.dim,))
 
 
@@ -184,6 +185,7 @@ class _DenseNet(nn.Module):
     steerable: bool
     pool_last: bool
     dropout: float
+    dropout_per: str = "site"
     momentum: float
     masked: bool
     residual: bool = False
@@ -197,6 +199,7 @@ class _DenseNet(nn.Module):
             mask = _occupancy(sites)
             for b, irr in enumerate(stage):
                 y = _DenseBlock(irr, steerable=self.steerable, dropout=self.dropout,
+                                dropout_per=self.dropout_per,
                                 momentum=self.momentum, masked=self.masked,
                                 name=f"stage{s}_block{b}")(grid, mask, irreps, train)
                 if self.residual and e3nn.Irreps(irr) == irreps:
@@ -230,6 +233,7 @@ class DenseBackbone(nn.Module):
     steerable: bool = True
     level_capacities: Sequence[int] | None = None
     dropout: float = 0.015
+    dropout_per: str = "site"
     momentum: float = 0.99
     masked: bool = False
 
@@ -241,7 +245,8 @@ class DenseBackbone(nn.Module):
             [plain_irreps(m) for m in stage] for stage in self.spec.stages]
         stage_in, levels = level_sites(st, self.spec, self.level_capacities)
         outs = _DenseNet(stages, steerable=self.steerable, pool_last=self.spec.pool_last,
-                         dropout=self.dropout, momentum=self.momentum, masked=self.masked,
+                         dropout=self.dropout,
+                         dropout_per=self.dropout_per, momentum=self.momentum, masked=self.masked,
                          residual=self.spec.residual, name="net")(st, stage_in, train)
         return [lv.with_features(read_back(g, lv), irr) for lv, (g, irr) in zip(levels, outs, strict=True)]
 
@@ -250,6 +255,7 @@ class _SparsePlainBlock(nn.Module):
     irreps_out: object
     _: dataclasses.KW_ONLY
     dropout: float
+    dropout_per: str = "site"
     momentum: float
     dataflow: str
 
@@ -260,7 +266,7 @@ class _SparsePlainBlock(nn.Module):
         x = SteerableBatchNorm(momentum=self.momentum, name="norm")(x, use_running_average=not train)
         x = x.with_features(jax.nn.relu(x.features))
         if self.dropout > 0:
-            x = FieldDropout(self.dropout, name="dropout")(x, deterministic=not train)
+            x = FieldDropout(self.dropout, per=self.dropout_per, name="dropout")(x, deterministic=not train)
         return x
 
 
@@ -271,6 +277,7 @@ class _SparsePlainNet(nn.Module):
     level_capacities: Sequence[int] | None
     pair_capacity: Sequence[int | None] | None
     dropout: float
+    dropout_per: str = "site"
     momentum: float
     dataflow: str
     residual: bool = False
@@ -278,7 +285,8 @@ class _SparsePlainNet(nn.Module):
     @nn.compact
     def __call__(self, st: SparseTensor, train: bool) -> list[SparseTensor]:
         def block(s, b, irreps):
-            conv = _SparsePlainBlock(irreps, dropout=self.dropout, momentum=self.momentum,
+            conv = _SparsePlainBlock(irreps, dropout=self.dropout,
+                                     dropout_per=self.dropout_per, momentum=self.momentum,
                                      dataflow=self.dataflow, name=f"stage{s}_block{b}")
             return lambda x, rb: conv(x, rb, train)
 
@@ -290,13 +298,14 @@ class _SparsePlainNet(nn.Module):
 class SparsePlainBackbone(nn.Module):
     """SP-Conv backbone: ordinary sparse convolutions on one shared rulebook per level (same
     rulebooks, pooling and capacities as :class:`~.backbones.Backbone`), batch norm over active
-    sites, ReLU, channel dropout (one draw per sample and channel, as FieldDropout)."""
+    sites, ReLU, channel dropout (FieldDropout on 0e channels)."""
 
     spec: BackboneSpec
     _: dataclasses.KW_ONLY
     level_capacities: Sequence[int] | None = None
     pair_capacity: Sequence[int | None] | None = None
     dropout: float = 0.015
+    dropout_per: str = "site"
     dataflow: str = DEFAULT_DATAFLOW
     momentum: float = 0.99
 
@@ -306,23 +315,27 @@ class SparsePlainBackbone(nn.Module):
         return _SparsePlainNet(stages, pool_last=self.spec.pool_last,
                                level_capacities=self.level_capacities,
                                pair_capacity=self.pair_capacity, dropout=self.dropout,
+                               dropout_per=self.dropout_per,
                                momentum=self.momentum, dataflow=self.dataflow,
                                residual=self.spec.residual, name="net")(st, train)
 
 
 def make_backbone(variant: str, spec: BackboneSpec, level_capacities=None, *, dropout: float = 0.015,
-                  dataflow: str = DEFAULT_DATAFLOW, momentum: float = 0.99, masked: bool = False,
-                  pair_capacity=None, name: str | None = None) -> nn.Module:
+                  dropout_per: str = "site", dataflow: str = DEFAULT_DATAFLOW, momentum: float = 0.99,
+                  masked: bool = False, pair_capacity=None, name: str | None = None) -> nn.Module:
     """The backbone module of ``variant`` (one of VARIANTS); all are called ``(st, train)`` and
     return the list of feature levels (SparseTensors on the same sites)."""
     if variant == "ss":
         return Backbone(spec, level_capacities=level_capacities, pair_capacity=pair_capacity,
-                        dropout=dropout, dataflow=dataflow, momentum=momentum, name=name)
+                        dropout=dropout, dropout_per=dropout_per, dataflow=dataflow,
+                        momentum=momentum, name=name)
     if variant == "sp":
         return SparsePlainBackbone(spec, level_capacities=level_capacities,
-                                   pair_capacity=pair_capacity, dropout=dropout, dataflow=dataflow,
+                                   pair_capacity=pair_capacity, dropout=dropout,
+                                   dropout_per=dropout_per, dataflow=dataflow,
                                    momentum=momentum, name=name)
     if variant in ("st", "dense"):
         return DenseBackbone(spec, steerable=variant == "st", level_capacities=level_capacities,
-                             dropout=dropout, momentum=momentum, masked=masked, name=name)
+                             dropout=dropout, dropout_per=dropout_per, momentum=momentum,
+                             masked=masked, name=name)
     raise ValueError(f"variant: unknown {variant!r}; choose one of {VARIANTS}")

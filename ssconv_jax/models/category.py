@@ -32,7 +32,7 @@ import numpy as np
 from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.models.configs import CategoryPoseConfig
 from ssconv_jax.models.encoder import PointEncoder, centroid
-from ssconv_jax.models.heads import HEADS, pose_from_votes
+from ssconv_jax.models.heads import make_head, pose_from_votes
 from ssconv_jax.models.steering import steering_of
 
 __all__ = ["CategoryPoseNet"]
@@ -52,8 +52,8 @@ class CategoryPoseNet(nn.Module):
 
     ``class_index`` indexes ``config.object_ids``. Returns a dict: R1 (B, 3, 3), t1 (B, 3),
     s1 (B, 3) metres, nocs1 (B, N, 3) (stage 1); R, t, s, nocs (final; nocs of the last stage, in
-    the same centred NOCS units); overflow (B,) bool, n_dropped (B,), votes1 (B, N, 3, 3) and
-    rel1 (B, N, 3) as in :class:`~ssconv_jax.models.instance.InstancePoseNet`.
+    the same centred NOCS units); overflow (B,) bool, n_dropped (B,), votes1 (B, N, 3, 3), rel1
+    (B, N, 3) and voters1 (B, N) as in :class:`~ssconv_jax.models.instance.InstancePoseNet`.
     """
 
     config: CategoryPoseConfig
@@ -64,23 +64,22 @@ class CategoryPoseNet(nn.Module):
                  n_iter: int | None = None):
         cfg = self.config
         enc_cfg = cfg.encoder
-        head_cls = HEADS[cfg.head.kind]
-        head_kw = cfg.head.module_kwargs()
         n_cls = len(cfg.object_ids)
         valid = jnp.asarray(valid, bool)
 
         enc = PointEncoder(enc_cfg, name="encoder")(points, rgb, valid, train=train)
-        votes, scalars = head_cls(enc.irreps, n_objects=n_cls, n_scalars=_N_SCALARS, name="head1",
-                                  **head_kw)(enc.features, enc.rel, class_index, valid)
-        R1, t1 = pose_from_votes(votes, enc.rel, enc.center, valid, enc_cfg.scale)
+        ok = enc.in_grid
+        votes, scalars = make_head(cfg.head, enc.irreps, n_objects=n_cls, n_scalars=_N_SCALARS,
+                                   name="head1")(enc.features, enc.rel, class_index, ok)
+        R1, t1 = pose_from_votes(votes, enc.rel, enc.center, ok, enc_cfg.scale, cfg.head.votes)
         ref = jnp.asarray(cfg.size_refs)[class_index]  # (B, 3)
-        s1, nocs1 = _size_nocs(scalars, valid, ref)
+        s1, nocs1 = _size_nocs(scalars, ok, ref)
         overflow, dropped = enc.overflow, enc.n_dropped
         R, t, s, nocs = R1, t1, s1, nocs1
         if cfg.steering is not None:
             steering = steering_of(cfg, enc.level_irreps, name="steering")
-            head2 = head_cls(enc.irreps, n_objects=n_cls, n_scalars=_N_SCALARS, name="head2",
-                             **head_kw)
+            head2 = make_head(cfg.stage2_head, enc.irreps, n_objects=n_cls, n_scalars=_N_SCALARS,
+                              name="head2")
             passes = (cfg.steering.n_iter if not train else 1) if n_iter is None else int(n_iter)
             unit = float(1 / np.sqrt(3))  # a normalised box (diagonal 1) is the stage-2 prior
             for _ in range(passes):
@@ -88,15 +87,15 @@ class CategoryPoseNet(nn.Module):
                 ref_norm = jnp.linalg.norm(ref, axis=-1)
                 sigma = jnp.clip(jnp.linalg.norm(s, axis=-1), cfg.sigma_clip[0] * ref_norm,
                                  cfg.sigma_clip[1] * ref_norm)[:, None]  # (B, 1)
-                q, f2, ovf, drp = steering(enc.level_features, points / sigma[:, None], valid, R,
-                                           t / sigma, train=train)
-                cq = centroid(q, valid)
+                q, f2, ok2, ovf, drp = steering(enc.level_features, points / sigma[:, None], ok, R,
+                                                t / sigma, train=train)
+                cq = centroid(q, ok2)
                 rel2 = (q - cq[:, None]) / cfg.steer_scale
-                v2, sc2 = head2(f2, rel2, class_index, valid)
-                R2, t2 = pose_from_votes(v2, rel2, cq, valid, cfg.steer_scale)
-                s2, nocs = _size_nocs(sc2, valid, unit)
+                v2, sc2 = head2(f2, rel2, class_index, ok2)
+                R2, t2 = pose_from_votes(v2, rel2, cq, ok2, cfg.steer_scale, cfg.stage2_head.votes)
+                s2, nocs = _size_nocs(sc2, ok2, unit)
                 R, t, s = R @ R2, t + sigma * jnp.einsum("bij,bj->bi", R, t2), sigma * s2
                 overflow, dropped = overflow | ovf, dropped + drp
         return {"R1": R1, "t1": t1, "s1": s1, "nocs1": nocs1, "R": R, "t": t, "s": s,
                 "nocs": nocs, "overflow": overflow, "n_dropped": dropped, "votes1": votes,
-                "rel1": enc.rel}
+                "rel1": enc.rel, "voters1": ok}

@@ -23,7 +23,8 @@ from ssconv_jax.core.point_voxel import INTERPOLATIONS
 from ssconv_jax.data.readers.nocs import NOCS_CLASS_IDS
 from ssconv_jax.models.backbones import BackboneSpec, backbone_spec
 from ssconv_jax.models.baselines import VARIANTS
-from ssconv_jax.models.heads import HEADS
+from ssconv_jax.models.heads import HEADS, VOTE_MODES
+from ssconv_jax.nn.dropout import DROPOUT_MODES
 
 __all__ = ["CategoryPoseConfig", "EncoderConfig", "HeadConfig", "InstancePoseConfig",
            "SteeringConfig", "tracking_config"]
@@ -56,7 +57,9 @@ class EncoderConfig(ConfigMixin):
     level_capacities: row capacity of each backbone level (None: N, never overflows).
     interpolation: Tensor-to-Point: "trilinear" (8 surrounding voxel centres) or "nearest3" (the
         original's 3 nearest centres with inverse-distance weights).
-    dropout: field dropout rate. bn_momentum: batch-norm running-statistics momentum (flax
+    dropout: field dropout rate; dropout_per: "site" (one draw per site and field, the
+        original's) or "sample" (one per sample and field: training-mode passes stay exactly
+        equivariant). bn_momentum: batch-norm running-statistics momentum (flax
         convention: 0.99 = the original's PyTorch 0.01, right for long runs; short runs need ~0.9,
         or the eval-mode statistics still carry their initial values).
     dataflow: sparse-conv dataflow; "auto" = "table" on submanifold convs, "gather_scatter" on
@@ -72,6 +75,7 @@ class EncoderConfig(ConfigMixin):
     level_capacities: tuple[int, ...] | None = None
     interpolation: str = "trilinear"
     dropout: float = 0.015
+    dropout_per: str = "site"
     bn_momentum: float = 0.99
     dataflow: str = "auto"
 
@@ -96,6 +100,9 @@ class EncoderConfig(ConfigMixin):
             raise ConfigError(f"EncoderConfig.input_capacity: must be >= 1, got {self.input_capacity}")
         if not 0 <= self.dropout < 1:
             raise ConfigError(f"EncoderConfig.dropout: must be in [0, 1), got {self.dropout}")
+        if self.dropout_per not in DROPOUT_MODES:
+            raise ConfigError(f"EncoderConfig.dropout_per: unknown {self.dropout_per!r}; choose one "
+                              f"of {DROPOUT_MODES}")
         if not 0 <= self.bn_momentum < 1:
             raise ConfigError(f"EncoderConfig.bn_momentum: must be in [0, 1), got {self.bn_momentum}")
         object.__setattr__(self, "level_capacities", _positive_ints(
@@ -134,16 +141,21 @@ class EncoderConfig(ConfigMixin):
 
 @dataclass(frozen=True)
 class HeadConfig(ConfigMixin):
-    """Per-point vote heads. kind: "equivariant" (ours; e3nn layers, exactly equivariant) or "mlp"
-    (the original's MLP on the feature channels as numbers). hidden: the hidden layers (irreps
-    strings for "equivariant", widths for "mlp"; None: the head's default)."""
+    """Per-point vote heads. kind: "equivariant" (ours; e3nn layers with products of types,
+    exactly equivariant) or "mlp" (the original's MLP on the feature channels as numbers).
+    hidden: the hidden layers (irreps strings for "equivariant", widths for "mlp"; None: the
+    head's default). votes: how the rotation votes are averaged, "unit" (the original's) or
+    "weighted" (by their length; see :func:`~ssconv_jax.models.heads.pose_from_votes`)."""
 
     kind: str = "equivariant"
     hidden: tuple | None = None
+    votes: str = "unit"
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ConfigError(f"HeadConfig.kind: unknown {self.kind!r}; choose one of {sorted(HEADS)}")
+        if self.votes not in VOTE_MODES:
+            raise ConfigError(f"HeadConfig.votes: unknown {self.votes!r}; choose one of {VOTE_MODES}")
 
     def module_kwargs(self) -> dict:
         return {} if self.hidden is None else {"hidden": tuple(self.hidden)}
@@ -161,6 +173,9 @@ class SteeringConfig(ConfigMixin):
     voxel_size: level-0 voxel size of the steered grids in the units of the steered cloud (None:
         the network's default: the encoder's voxel size for instance pose; 1.5 / grid box
         diagonals for category pose, whose stage 2 sees the cloud divided by its size).
+    head: the stage-2 head (None: the same kind as stage 1). Stage 2 sees steered, rotation
+        invariant features, so any head keeps the whole network exactly equivariant as long as
+        stage 1 is: an equivariant stage 1 with an MLP stage 2 is equivariant too.
     """
 
     levels: tuple[int, ...] | None = None
@@ -168,6 +183,7 @@ class SteeringConfig(ConfigMixin):
     dilate_capacities: tuple[int, ...] | None = None
     n_iter: int = 1
     voxel_size: float | None = None
+    head: HeadConfig | None = None
 
     def __post_init__(self):
         if self.n_iter < 1:
@@ -229,6 +245,11 @@ class InstancePoseConfig(ConfigMixin):
         return self.steering is not None
 
     @property
+    def stage2_head(self) -> HeadConfig:
+        """The refinement stage's head config (``steering.head``, else ``head``)."""
+        return (self.steering.head if self.steering else None) or self.head
+
+    @property
     def steer_voxel_sizes(self) -> tuple[float, ...]:
         v0 = (self.steering.voxel_size if self.steering else None) or self.encoder.voxel_size
         return tuple(v0 * s for s in self.encoder.level_strides)
@@ -280,6 +301,11 @@ class CategoryPoseConfig(ConfigMixin):
     @property
     def two_stage(self) -> bool:
         return self.steering is not None
+
+    @property
+    def stage2_head(self) -> HeadConfig:
+        """The refinement stage's head config (``steering.head``, else ``head``)."""
+        return (self.steering.head if self.steering else None) or self.head
 
     @property
     def size_refs(self) -> np.ndarray:

@@ -33,6 +33,8 @@ class EncodedCloud(NamedTuple):
     level_irreps: per level, the irreps string of its channels.
     center: (B, 3) centroid of the valid points; rel: (B, N, 3) points relative to it, in units
         of ``EncoderConfig.scale`` (the heads' length unit).
+    in_grid: (B, N) bool, valid points that landed in a voxel: the only ones that may vote (a
+        point outside the grid has no features; the original drops such points too).
     overflow: (B,) bool, some capacity was too small (results not trustworthy).
     n_dropped: (B,) int32 valid points outside the grid (counted, never silent).
     """
@@ -41,6 +43,7 @@ class EncodedCloud(NamedTuple):
     level_irreps: list
     center: jax.Array
     rel: jax.Array
+    in_grid: jax.Array
     overflow: jax.Array
     n_dropped: jax.Array
 
@@ -68,11 +71,17 @@ class PointEncoder(nn.Module):
     @nn.compact
     def __call__(self, points, rgb, valid, train: bool = True) -> EncodedCloud:
         cfg = self.config
-        valid = jnp.asarray(valid, bool)
-        feats = point_features(rgb, valid)
+        # a NaN / inf point is dropped and counted (voxelize counts it in n_dropped); zeroing it
+        # here keeps it out of the centroid and the relative positions as well
+        given = jnp.asarray(valid, bool)
+        finite = jnp.all(jnp.isfinite(points), axis=-1, keepdims=True)
         vg = jax.vmap(lambda p, f, v: voxelize(p, f, v, cfg.voxel_size, (cfg.grid,) * 3,
-                                               capacity=cfg.input_capacity))(points, feats, valid)
+                                               capacity=cfg.input_capacity))(
+            points, point_features(rgb, given), given)
+        points = jnp.where(finite, points, 0.0)
+        valid = given & finite[..., 0]
         levels = make_backbone(cfg.variant, cfg.spec, cfg.level_caps(), dropout=cfg.dropout,
+                               dropout_per=cfg.dropout_per,
                                dataflow=cfg.dataflow, momentum=cfg.bn_momentum,
                                name="backbone")(vg.st, train=train)
         interp = functools.partial(tensor_to_point, method=cfg.interpolation)
@@ -81,5 +90,6 @@ class PointEncoder(nn.Module):
         center = centroid(points, valid)
         rel = (points - center[:, None]) / cfg.scale
         overflow = vg.st.overflow | jnp.any(jnp.stack([x.overflow for x in levels]), axis=0)
-        return EncodedCloud(level_feats, [str(x.irreps) for x in levels], center, rel, overflow,
-                            vg.n_dropped)
+        in_grid = valid & (vg.point_row >= 0)
+        return EncodedCloud(level_feats, [str(x.irreps) for x in levels], center, rel, in_grid,
+                            overflow, vg.n_dropped)

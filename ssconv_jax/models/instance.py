@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from ssconv_jax.core.rotations import compose_poses
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.encoder import PointEncoder, centroid
-from ssconv_jax.models.heads import HEADS, pose_from_votes
+from ssconv_jax.models.heads import make_head, pose_from_votes
 from ssconv_jax.models.steering import steering_of
 
 __all__ = ["InstancePoseNet"]
@@ -33,8 +33,9 @@ class InstancePoseNet(nn.Module):
     ``obj_index`` indexes ``config.object_ids``. Returns a dict: R1 (B, 3, 3), t1 (B, 3)
     (stage 1), R, t (final; = stage 1 without a second stage), overflow (B,) bool (some
     capacity was too small: results are not trustworthy), n_dropped (B,) points outside the grid,
-    votes1 (B, N, 3, 3) stage-1 per-point votes [offset, a, b] and rel1 (B, N, 3) the points
-    relative to the centroid (in units of ``config.scale``; see heads.pose_from_votes).
+    votes1 (B, N, 3, 3) stage-1 per-point votes [offset, a, b], rel1 (B, N, 3) the points
+    relative to the centroid (in units of ``config.scale``; see heads.pose_from_votes) and
+    voters1 (B, N) bool the points whose votes count (valid and inside the grid).
     """
 
     config: InstancePoseConfig
@@ -44,28 +45,28 @@ class InstancePoseNet(nn.Module):
     def __call__(self, points, rgb, valid, obj_index, train: bool = True, n_iter: int | None = None):
         cfg = self.config
         enc_cfg = cfg.encoder
-        head_cls = HEADS[cfg.head.kind]
-        head_kw = cfg.head.module_kwargs()
         n_obj = len(cfg.object_ids)
         valid = jnp.asarray(valid, bool)
 
         enc = PointEncoder(enc_cfg, name="encoder")(points, rgb, valid, train=train)
-        votes = head_cls(enc.irreps, n_objects=n_obj, name="head1", **head_kw)(
-            enc.features, enc.rel, obj_index, valid)
-        R1, t1 = pose_from_votes(votes, enc.rel, enc.center, valid, enc_cfg.scale)
+        votes = make_head(cfg.head, enc.irreps, n_objects=n_obj, name="head1")(
+            enc.features, enc.rel, obj_index, enc.in_grid)
+        R1, t1 = pose_from_votes(votes, enc.rel, enc.center, enc.in_grid, enc_cfg.scale,
+                                 cfg.head.votes)
         overflow, dropped = enc.overflow, enc.n_dropped
         R, t = R1, t1
         if cfg.steering is not None:
             steering = steering_of(cfg, enc.level_irreps, name="steering")
-            head2 = head_cls(enc.irreps, n_objects=n_obj, name="head2", **head_kw)
+            head2 = make_head(cfg.stage2_head, enc.irreps, n_objects=n_obj, name="head2")
             passes = (cfg.steering.n_iter if not train else 1) if n_iter is None else int(n_iter)
             for _ in range(passes):
-                q, f2, ovf, drp = steering(enc.level_features, points, valid, R, t, train=train)
-                cq = centroid(q, valid)
+                q, f2, ok2, ovf, drp = steering(enc.level_features, points, enc.in_grid, R, t,
+                                                train=train)
+                cq = centroid(q, ok2)
                 rel2 = (q - cq[:, None]) / enc_cfg.scale
-                R2, t2 = pose_from_votes(head2(f2, rel2, obj_index, valid), rel2, cq, valid,
-                                         enc_cfg.scale)
+                R2, t2 = pose_from_votes(head2(f2, rel2, obj_index, ok2), rel2, cq, ok2,
+                                         enc_cfg.scale, cfg.stage2_head.votes)
                 R, t = compose_poses(jax.lax.stop_gradient(R), jax.lax.stop_gradient(t), R2, t2)
                 overflow, dropped = overflow | ovf, dropped + drp
         return {"R1": R1, "t1": t1, "R": R, "t": t, "overflow": overflow, "n_dropped": dropped,
-                "votes1": votes, "rel1": enc.rel}
+                "votes1": votes, "rel1": enc.rel, "voters1": enc.in_grid}

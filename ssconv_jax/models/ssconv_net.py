@@ -58,6 +58,7 @@ class SSConvNet(nn.Module):
     _: dataclasses.KW_ONLY
     kernel_size: int = 3
     dropout: float = 0.015
+    dropout_per: str = "site"
     parity: bool = False
     pool_last: bool = True
     level_capacities: Sequence[int] | None = None
@@ -70,6 +71,7 @@ class SSConvNet(nn.Module):
     def __call__(self, st: SparseTensor, train: bool = True) -> list[SparseTensor]:
         def block(s, b, irreps):
             conv = SSConvBlock(irreps, kernel_size=self.kernel_size, dropout=self.dropout,
+                               dropout_per=self.dropout_per,
                                parity=self.parity, dataflow=self.dataflow, momentum=self.momentum,
                                name=f"stage{s}_block{b}")
             return lambda x, rb: conv(x, rb, train=train)

@@ -50,7 +50,8 @@ class FeatureSteering(nn.Module):
 
     Call ``(features, points, valid, R, t, train)`` with per-level features (B, N, C_k);
     returns (steered points q (B, N, 3), refined per-point features (B, N, sum C_k),
-    overflow (B,) bool, n_dropped (B,) int32).
+    in_grid (B, N) bool: valid points inside the steered grids (the only ones with refined
+    features, so the only ones that may vote), overflow (B,) bool, n_dropped (B,) int32).
     """
 
     level_irreps: Sequence[object]
@@ -61,6 +62,7 @@ class FeatureSteering(nn.Module):
     dilate_capacities: Sequence[int]
     refine: Sequence[bool] | None = None
     dropout: float = 0.015
+    dropout_per: str = "site"
     dataflow: str = DEFAULT_DATAFLOW
     momentum: float = 0.99
     interpolation: str = "trilinear"
@@ -69,7 +71,7 @@ class FeatureSteering(nn.Module):
     def __call__(self, features, points, valid, R, t, train: bool = True):
         R, t = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
         outs, overflow, dropped = [], False, 0
-        q = None
+        q, in_grid = None, valid
         for k, irreps in enumerate(self.level_irreps):
             irreps = as_irreps(irreps)
             q, f = steer(points, features[k], irreps, R, t)
@@ -81,16 +83,19 @@ class FeatureSteering(nn.Module):
                                     capacity=self.capacities[k], irreps=irreps)
             vg = jax.vmap(vox)(q, f, valid)
             x = SSConvBlock(irreps, mode="dilating", out_capacity=self.dilate_capacities[k],
-                            dropout=self.dropout, dataflow=self.dataflow, momentum=self.momentum,
+                            dropout=self.dropout,
+                            dropout_per=self.dropout_per, dataflow=self.dataflow, momentum=self.momentum,
                             name=f"level{k}_dilate")(vg.st, train=train)
-            x = SSConvBlock(irreps, dropout=self.dropout, dataflow=self.dataflow,
+            x = SSConvBlock(irreps, dropout=self.dropout,
+                            dropout_per=self.dropout_per, dataflow=self.dataflow,
                             momentum=self.momentum, name=f"level{k}_subm")(x, train=train)
             g = (q - vg.origin[:, None, :]) / self.voxel_sizes[k]
             fk, _ = jax.vmap(INTERPOLATIONS[self.interpolation])(x, g, valid)
             outs.append(fk)
             overflow = overflow | x.overflow | vg.st.overflow
             dropped = dropped + vg.n_dropped
-        return q, jnp.concatenate(outs, -1), overflow, dropped
+            in_grid = in_grid & (vg.point_row >= 0)
+        return q, jnp.concatenate(outs, -1), in_grid, overflow, dropped
 
 
 def steering_of(config, level_irreps, name: str | None = None) -> FeatureSteering:
@@ -103,5 +108,6 @@ def steering_of(config, level_irreps, name: str | None = None) -> FeatureSteerin
     return FeatureSteering(level_irreps, voxel_sizes=config.steer_voxel_sizes,
                            grid_shapes=enc.level_shapes, capacities=caps, dilate_capacities=dilate,
                            refine=st.refine_mask(enc.n_levels), dropout=enc.dropout,
+                           dropout_per=enc.dropout_per,
                            dataflow=enc.dataflow, momentum=enc.bn_momentum,
                            interpolation=enc.interpolation, name=name)

@@ -32,6 +32,7 @@ class SSConvBlock(nn.Module):
     mode: str = "submanifold"
     out_capacity: int | None = None
     dropout: float = 0.015
+    dropout_per: str = "site"
     parity: bool = False
     band_limit: Sequence[int] | None = None
     sigma: float = DEFAULT_SIGMA
@@ -48,5 +49,5 @@ class SSConvBlock(nn.Module):
         x = SteerableBatchNorm(momentum=self.momentum, name="norm")(x, use_running_average=not train)
         x = x.with_features(gate(x.features, irreps_out), irreps_out)
         if self.dropout > 0:
-            x = FieldDropout(self.dropout, name="dropout")(x, deterministic=not train)
+            x = FieldDropout(self.dropout, per=self.dropout_per, name="dropout")(x, deterministic=not train)
         return x

@@ -26,6 +26,7 @@ from ssconv_jax.data.readers.nocs import NocsDataset, instance_points, is_nocs_s
 from ssconv_jax.metrics.pose import rotation_error_deg_jnp
 from ssconv_jax.models.category import CategoryPoseNet
 from ssconv_jax.models.configs import CategoryPoseConfig
+from ssconv_jax.models.heads import vote_axes
 from ssconv_jax.pipelines.scaffold import (
     StepBatches,
     augment,
@@ -180,15 +181,15 @@ def _nocs_loss(nocs, b):
     return jnp.sum(per_point * w, 1) / jnp.maximum(jnp.sum(w, 1), 1.0)
 
 
-def category_vote_loss(votes, b, scale: float):
-    """Per-point stage-1 votes [offset, a, b] (B, N, 3, 3): the offset should reach the centre,
-    a and b the label's x and y axes (the canonicalised label is unique for symmetric ones too)."""
+def category_vote_loss(votes, voters, b, scale: float, mode: str = "unit"):
+    """Per-point stage-1 votes [offset, a, b] (B, N, 3, 3) of the voting points ``voters``
+    (B, N) bool: the offset should reach the centre, a and b the label's x and y axes (the
+    canonicalised label is unique for symmetric ones too). Returns (B,)."""
     target_o = (b["t"][:, None, :] - b["points"]) / scale
     lo = jnp.sum((votes[:, :, 0] - target_o) ** 2, -1)
-    unit = votes[:, :, 1:] / jnp.sqrt(jnp.sum(votes[:, :, 1:] ** 2, -1, keepdims=True) + 1e-12)
     axes = jnp.swapaxes(b["R"][:, :, :2], 1, 2)
-    lr = jnp.sum((unit - axes[:, None]) ** 2, axis=(-1, -2))
-    return jnp.mean(lo + lr, axis=1)
+    lr = jnp.sum((vote_axes(votes, mode) - axes[:, None]) ** 2, axis=(-1, -2))
+    return masked_mean(lo + lr, voters, axis=1)
 
 
 def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0.02,
@@ -231,7 +232,8 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
                 ln = masked_mean(_nocs_loss(nocs, b), v)
                 total, metrics[f"nocs{tag}"] = total + nocs_weight * ln, ln
         if vote_weight > 0:
-            lv = masked_mean(category_vote_loss(out["votes1"], b, cfg.encoder.scale), v)
+            lv = masked_mean(category_vote_loss(out["votes1"], out["voters1"], b, cfg.encoder.scale,
+                                                 cfg.head.votes), v)
             total, metrics["votes1"] = total + vote_weight * lv, lv
         diag = jnp.linalg.norm(b["size"], axis=-1)
         metrics["rot_deg"] = masked_mean(rotation_error_deg_jnp(out["R"], b["R"], b["symmetric"]), v)

@@ -27,6 +27,7 @@ from ssconv_jax.data.readers.bop import read_models_info
 from ssconv_jax.data.readers.linemod_meta import LINEMOD_DIAMETERS_MM, LINEMOD_NAMES
 from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object
 from ssconv_jax.models.configs import InstancePoseConfig
+from ssconv_jax.models.heads import vote_axes
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
 from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
@@ -49,18 +50,18 @@ class InstanceBatches(StepBatches):
             make_example, n_points=n_points, n_model_points=n_model_points), seed)
 
 
-def vote_loss(votes, rel, batch, scale: float):
-    """Per-point auxiliary loss on stage-1 votes (B, N, 3, 3) = [offset, a, b]: the offset should
-    reach the object centre, (t - p) / scale, and for objects without a continuous symmetry the
-    unit vectors a, b should be the model's x and y axes in the camera, R[:, 0] and R[:, 1].
-    Dense supervision converges much faster than the averaged pose alone."""
+def vote_loss(votes, voters, batch, scale: float, mode: str = "unit"):
+    """Per-point auxiliary loss on stage-1 votes (B, N, 3, 3) = [offset, a, b] of the voting
+    points ``voters`` (B, N) bool: the offset should reach the object centre, (t - p) / scale,
+    and for objects without a continuous symmetry the unit vectors a, b should be the model's x
+    and y axes in the camera, R[:, 0] and R[:, 1]. Dense supervision converges much faster than
+    the averaged pose alone."""
     target_o = (batch["t"][:, None, :] - batch["points"]) / scale
     lo = jnp.sum((votes[:, :, 0] - target_o) ** 2, -1)
-    unit = votes[:, :, 1:] / jnp.sqrt(jnp.sum(votes[:, :, 1:] ** 2, -1, keepdims=True) + 1e-12)
     axes = jnp.swapaxes(batch["R"][:, :, :2], 1, 2)  # (B, 2, 3): columns 0, 1
-    lr = jnp.sum((unit - axes[:, None]) ** 2, axis=(-1, -2))
+    lr = jnp.sum((vote_axes(votes, mode) - axes[:, None]) ** 2, axis=(-1, -2))
     lr = jnp.where(batch["symmetric"][:, None], 0.0, lr)
-    per_sample = jnp.mean(lo + lr, axis=1)
+    per_sample = masked_mean(lo + lr, voters, axis=1)
     return masked_mean(per_sample, batch["valid"])
 
 
@@ -90,7 +91,8 @@ def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0
         l1, _ = point_matching_loss(out["R1"], out["t1"], *args)
         total, metrics = l1, {"add1": l1}
         if vote_weight > 0:
-            lv = vote_loss(out["votes1"], out["rel1"], b, net.config.encoder.scale)
+            lv = vote_loss(out["votes1"], out["voters1"], b, net.config.encoder.scale,
+                           net.config.head.votes)
             total, metrics["votes1"] = total + vote_weight * lv, lv
         if two:
             l2, _ = point_matching_loss(out["R"], out["t"], *args)

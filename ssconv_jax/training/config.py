@@ -30,8 +30,9 @@ class TrainConfig(ConfigMixin):
       steps: total number of updates of the run (a resumed run continues up to this count).
       batch_size: samples per batch; used only for the samples/s throughput.
       lr, b1, b2: Adam learning rate and moment decays.
-      decay_steps, decay_rate: staircase schedule ``lr * decay_rate ** (step // decay_steps)``;
-        set ``decay_steps`` to the steps of one epoch; 0 keeps the rate constant.
+      decay_steps, decay_rate: staircase schedule ``lr * decay_rate ** (step // decay_steps)``,
+        in optimiser steps whatever the dataset size (the original halves every 3000 batches on
+        LineMOD, 5000 on REAL275); 0 keeps the rate constant.
       clip_norm: clip gradients to this global norm first; None disables clipping.
       seed: seeds the parameter init and the per-step rng.
       log_every: a log line every this many steps (and at the last step).

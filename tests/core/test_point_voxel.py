@@ -43,6 +43,24 @@ def test_voxelize_matches_numpy():
     assert bool(small.st.overflow)
 
 
+def test_voxelize_drops_and_counts_non_finite_points():
+    """One NaN and one inf point: the grid is that of the cloud without them (the centroid does
+    not become NaN, the cloud does not collapse into one voxel) and both are counted."""
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.1, 0.1, (20, 3)).astype(np.float32)
+    feats = rng.normal(size=(20, 2)).astype(np.float32)
+    valid = np.ones(20, bool)
+    ref = voxelize(pts[:18], feats[:18], valid[:18], 0.02, (16, 16, 16))
+    bad = pts.copy()
+    bad[18, 1], bad[19, 0] = np.nan, np.inf
+    out = voxelize(bad, feats, valid, 0.02, (16, 16, 16))
+    assert int(out.n_dropped) == 2 and int(ref.n_dropped) == 0
+    assert int(out.st.mask.sum()) == int(ref.st.mask.sum()) > 1
+    np.testing.assert_allclose(np.asarray(out.origin), np.asarray(ref.origin), atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(out.point_row)[18:], [-1, -1])
+    assert np.isfinite(np.asarray(out.st.features)).all()
+
+
 def test_voxelize_bad_input():
     with pytest.raises(ValueError, match="points"):
         voxelize(np.zeros((4, 2)), np.zeros((4, 1)), np.ones(4, bool), 0.01)

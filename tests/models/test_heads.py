@@ -47,18 +47,39 @@ def test_pose_rotates_with_the_votes():
     np.testing.assert_allclose(np.asarray(tQ), np.asarray(t @ Q.T), atol=1e-5)
 
 
-def test_equivariant_head_jacobian_per_input_type():
-    """Which l-blocks of the features reach the votes at initialisation (reported: today's
-    e3nn.flax.Linear head connects equal irreps only, so l = 2 / 3 blocks are cut off)."""
-    irreps = e3nn.Irreps("1x0e + 1x1o + 1x2e + 1x3o")
-    head = EquivariantPoseHead(irreps, n_objects=1)
-    f = jax.random.normal(jax.random.PRNGKey(0), (1, 3, irreps.dim))
-    rel = jax.random.normal(jax.random.PRNGKey(1), (1, 3, 3))
-    idx = jnp.zeros((1,), jnp.int32)
-    v = jax.jit(head.init)(jax.random.PRNGKey(2), f, rel, idx)
-    J = jax.jit(jax.jacobian(lambda x: head.apply(v, x, rel, idx)))(f)  # (1, 3, 3, 3, 1, 3, dim)
+def _head(n=3):
+    irreps = e3nn.Irreps("2x0e + 2x1o + 2x2e + 2x3o")
+    head = EquivariantPoseHead(irreps, n_objects=2, hidden=("8x0e + 4x1o + 2x2e", "8x0e + 4x1o"),
+                               products=4)
+    f = jax.random.normal(jax.random.PRNGKey(0), (2, n, irreps.dim))
+    rel = jax.random.normal(jax.random.PRNGKey(1), (2, n, 3))
+    idx = jnp.asarray([0, 1], jnp.int32)
+    valid = jnp.asarray([[True] * n, [True] * (n - 1) + [False]])
+    v = jax.jit(head.init)(jax.random.PRNGKey(2), f, rel, idx, valid)
+    return irreps, head, v, f, rel, idx, valid
+
+
+def test_equivariant_head_every_input_type_reaches_the_votes():
+    """The Jacobian of the votes with respect to each l-block of the features is non-zero at
+    initialisation, for every l (the old e3nn.flax.Linear head cut l = 2 and 3 off)."""
+    irreps, head, v, f, rel, idx, valid = _head()
+    J = jax.jit(jax.jacobian(lambda x: head.apply(v, x, rel, idx, valid)))(f)  # (2,3,3,3, 2,3,dim)
     reach = {}
     for (_, ir), sl in zip(irreps, irreps.slices(), strict=True):
         reach[ir.l] = float(jnp.abs(J[..., sl]).max())
     print("max |d votes / d features| per input l:", reach)
-    assert reach[0] > 0 and reach[1] > 0  # scalars and vectors do reach the votes
+    assert all(reach[l] > 1e-3 for l in (0, 1, 2, 3)), reach
+    # the invalid point does not reach the other points' votes (it is left out of the summary)
+    assert float(jnp.abs(J[1, :2, :, :, 1, 2]).max()) == 0.0
+    assert float(jnp.abs(J[0, :2, :, :, 0, 2]).max()) > 0.0  # a valid one does
+
+
+def test_equivariant_head_is_equivariant_under_continuous_rotations():
+    irreps, head, v, f, rel, idx, valid = _head()
+    out = head.apply(v, f, rel, idx, valid)
+    for k in range(3):
+        Q = e3nn.rand_matrix(jax.random.PRNGKey(10 + k), ())
+        outQ = head.apply(v, f @ irreps.D_from_matrix(Q).T, rel @ Q.T, idx, valid)
+        err = float(jnp.abs(outQ - jnp.einsum("ij,bnkj->bnki", Q, out)).max())
+        assert err < 1e-5 * max(1.0, float(jnp.abs(out).max())), err
+    assert float(jnp.abs(out).max()) > 1e-3  # not trivially zero

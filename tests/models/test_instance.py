@@ -5,7 +5,7 @@ import pytest
 
 from ssconv_jax.core.equivariance import grid_rotations
 from ssconv_jax.models.configs import InstancePoseConfig
-from tests.pose_helpers import batch_of, surface_cloud, tiny_config, tiny_net
+from tests.pose_helpers import batch_of, net_of, surface_cloud, tiny_config, tiny_net
 
 # its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
 pytestmark = pytest.mark.xdist_group("instance_net")
@@ -13,8 +13,8 @@ pytestmark = pytest.mark.xdist_group("instance_net")
 ROTS = grid_rotations()
 
 
-def _pose_equivariance(head, rotations):
-    net, variables, apply = tiny_net(head)
+def _pose_equivariance(head, rotations, config=None):
+    net, variables, apply = tiny_net(head) if config is None else net_of(config)
     pts, rgb, valid, oi = batch_of([surface_cloud(2), surface_cloud(3)], [0, 1])
     base = apply(variables, pts, rgb, valid, oi)
     errs = []
@@ -48,6 +48,47 @@ def test_equivariant_head_whole_network_is_exactly_equivariant():
 def test_mlp_head_is_not_equivariant():
     errs, _ = _pose_equivariance("mlp", ROTS[1:])
     assert errs.max() > 1e-2, errs  # the original's heads: a large, reported deviation
+
+
+@pytest.mark.parametrize("head", ["equivariant", "mlp"])
+def test_points_outside_the_grid_do_not_vote(head):
+    """Two valid points 1 m either side of the centroid (the 0.32 m grid cannot hold them, and
+    the centroid does not move): the poses equal those with the two points marked invalid."""
+    _, variables, apply = tiny_net(head)
+    pts, rgb, valid, oi = batch_of([surface_cloud(2), surface_cloud(3)], [0, 1])
+    c0 = pts[:, :-2].mean(1)
+    pts[:, -2], pts[:, -1] = c0 + [1.0, 0, 0], c0 - [1.0, 0, 0]
+    out = apply(variables, pts, rgb, valid, oi)
+    without = valid.copy()
+    without[:, -2:] = False
+    ref = apply(variables, pts, rgb, without, oi)
+    assert np.asarray(out["n_dropped"]).tolist() == [2, 2]
+    assert not np.asarray(out["voters1"])[:, -2:].any()
+    for k in ("R1", "t1", "R", "t"):
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), atol=2e-5, err_msg=k)
+
+
+def test_a_nan_point_is_dropped_and_counted():
+    _, variables, apply = tiny_net("equivariant")
+    pts, rgb, valid, oi = batch_of([surface_cloud(2), surface_cloud(3)], [0, 1])
+    without = valid.copy()
+    without[0, 5] = False
+    ref = apply(variables, pts, rgb, without, oi)
+    pts[0, 5] = np.nan
+    out = apply(variables, pts, rgb, valid, oi)
+    assert np.asarray(out["n_dropped"]).tolist() == [1, 0]
+    for k in ("R", "t"):
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), atol=2e-5, err_msg=k)
+
+
+def test_stage_heads_are_selectable_and_the_mixed_network_is_equivariant():
+    """Equivariant stage 1 + MLP stage 2: stage 2 sees steered (invariant) inputs, so the whole
+    network stays exactly equivariant under the grid rotations."""
+    cfg = tiny_config(steer_head="mlp")
+    assert cfg.head.kind == "equivariant" and cfg.stage2_head.kind == "mlp"
+    errs, base = _pose_equivariance("equivariant", ROTS[1:], cfg)
+    assert errs.max() < 2e-5, errs
+    assert np.abs(np.asarray(base["R"]) - np.asarray(base["R1"])).max() > 1e-4
 
 
 def test_config_round_trip_and_errors():

@@ -25,8 +25,10 @@ def _cloud(seed=0, density=0.1, capacity=CAPACITY):
 
 @pytest.fixture(scope="module")
 def net_and_vars():
-    # 5 blocks, two pools, irreps up to l = 3
-    net = SSConvNet(stages=[[L3, L3], [L3, L3], ["4x0e+1x1o"]], dropout=0.1)
+    # 5 blocks, two pools, irreps up to l = 3; per-sample dropout masks, so that training-mode
+    # passes are exactly equivariant too (per-site masks move with the sites: equivariant in
+    # distribution only)
+    net = SSConvNet(stages=[[L3, L3], [L3, L3], ["4x0e+1x1o"]], dropout=0.1, dropout_per="sample")
     st = _cloud()
     variables = jax.jit(lambda k, s: net.init(k, s, train=False))(jax.random.PRNGKey(0), st)
     return net, variables
@@ -134,7 +136,8 @@ def test_avg_pool_equals_dense_average_pooling():
 
 def test_field_dropout_drops_whole_fields_and_gate_layout():
     st = _cloud(seed=9).replace(irreps=sj.steerable_irreps((1, 1)))
-    y = FieldDropout(0.5).apply({}, st, deterministic=False, rngs={"dropout": jax.random.PRNGKey(3)})
+    y = FieldDropout(0.5, per="sample").apply({}, st, deterministic=False,
+                                              rngs={"dropout": jax.random.PRNGKey(3)})
     f = np.asarray(y.features)[np.asarray(st.mask)]
     kept = [np.any(f[:, 0] != 0), np.any(f[:, 1:] != 0)]
     for k, sl in zip(kept, [slice(0, 1), slice(1, 4)], strict=True):
@@ -144,6 +147,28 @@ def test_field_dropout_drops_whole_fields_and_gate_layout():
     assert str(sj.gate_irreps("2x0e+1x1o+2x2e")) == "2x0e+3x0e+1x1o+2x2e"
     with pytest.raises(ValueError, match="gate"):
         sj.gate(jnp.zeros((3, 5)), "2x0e+1x1o")
+
+
+def test_site_dropout_draws_per_site_and_field_independently_of_rows_and_capacity():
+    st = _cloud(seed=11).replace(irreps=sj.steerable_irreps((1, 1)))  # 1x0e + 1x1o
+    drop = FieldDropout(0.3)  # per="site", the original's
+    rngs = {"dropout": jax.random.PRNGKey(5)}
+    y = drop.apply({}, st, deterministic=False, rngs=rngs)
+    # the same sites in another row order, with more padding rows: the same mask per site
+    perm = np.random.default_rng(0).permutation(CAPACITY)
+    big = sj.SparseTensor.from_dense(st.to_dense(), CAPACITY + 40, st.irreps)
+    yb = drop.apply({}, big, deterministic=False, rngs=rngs)
+    shuffled = st.replace(coords=st.coords[perm], features=st.features[perm], mask=st.mask[perm])
+    ys = drop.apply({}, shuffled, deterministic=False, rngs=rngs)
+    np.testing.assert_allclose(np.asarray(yb.to_dense()), np.asarray(y.to_dense()), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ys.to_dense()), np.asarray(y.to_dense()), atol=1e-6)
+    f, x = np.asarray(y.features)[np.asarray(st.mask)], np.asarray(st.features)[np.asarray(st.mask)]
+    vec_kept = np.any(f[:, 1:4] != 0, axis=1)
+    # a vector field is kept or dropped whole, at each site on its own
+    np.testing.assert_allclose(f[vec_kept, 1:4], x[vec_kept, 1:4] / 0.7, rtol=1e-5)
+    assert 0 < (~vec_kept).sum() < len(vec_kept)  # some sites drop it, others keep it
+    with pytest.raises(ValueError, match="FieldDropout.per"):
+        FieldDropout(0.3, per="voxel").apply({}, st, deterministic=False, rngs=rngs)
 
 
 def test_block_dilating_mode_and_irreps_mismatch():

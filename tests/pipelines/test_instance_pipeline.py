@@ -76,8 +76,14 @@ def test_vote_loss_is_zero_for_perfect_votes(samples):
     off = (b["t"][:, None] - b["points"]) / scale
     axes = np.swapaxes(b["R"][:, :, :2], 1, 2)
     votes = np.concatenate([off[:, :, None], np.broadcast_to(axes[:, None], (2, 64, 2, 3))], 2)
-    assert float(vote_loss(jnp.asarray(votes), None, b, scale)) < 1e-8
-    assert float(vote_loss(jnp.asarray(votes) + 0.1, None, b, scale)) > 1e-3
+    voters = np.ones((2, 64), bool)
+    assert float(vote_loss(jnp.asarray(votes), voters, b, scale)) < 1e-8
+    assert float(vote_loss(jnp.asarray(votes) + 0.1, voters, b, scale)) > 1e-3
+    # points that do not vote (outside the grid) do not count, whatever their votes
+    voters[:, 40:] = False
+    garbage = votes.copy()
+    garbage[:, 40:] += 5.0
+    assert float(vote_loss(jnp.asarray(garbage), voters, b, scale)) < 1e-8
 
 
 def test_object_names_come_from_the_dataset(foreign, tmp_path):
@@ -138,10 +144,15 @@ def test_run_files(runs):
     assert (run_dir / "training.png").stat().st_size > 0
     log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+    # the schedule is the one given, in steps: decay_steps 0 stays 0 (a constant rate), it is not
+    # replaced by the steps of one pass over the data (which halved the rate every 2 steps here)
+    lrs = [r["lr"] for r in log if "lr" in r]
+    assert len(lrs) == 4 and all(lr == pytest.approx(0.01) for lr in lrs), lrs
     assert {"add1", "add2", "rot_deg", "trans_mm", "overflow"} <= set(log[0])
     meta = json.loads((run_dir / "config.json").read_text())["meta"]
     assert meta["task"] == "instance"
     assert meta["given"]["objects"] is None and meta["run"]["objects"] == [2, 10]  # resolved
+    assert meta["run"]["train"]["decay_steps"] == meta["given"]["train"]["decay_steps"] == 0
     given, resolved = meta["given"]["model"]["encoder"], meta["run"]["model"]["encoder"]
     assert given["input_capacity"] is None and resolved["input_capacity"]
 

@@ -3,7 +3,8 @@
 
 =====================  =======================================================================
 ``train_tracking``     NOCS dataset -> trained one-stage tracking net (perturbed previous poses)
-``evaluate_tracking``  run folder + NOCS videos -> 5deg5cm, IoU25, r_err, t_err, FPS
+``evaluate_tracking``  run folder + NOCS videos -> 5deg5cm, IoU25, r_err, t_err, FPS under
+                       our protocol and 6-PACK's ``benchmark.py`` side by side
                        (in ``<run>/eval/<dataset>-<split>/``)
 ``demo_tracking``      synthetic videos (generated if absent) -> train -> track -> table
 =====================  =======================================================================
@@ -18,7 +19,7 @@ import numpy as np
 from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.readers.nocs import NocsDataset
-from ssconv_jax.metrics.tracking import tracking_metrics
+from ssconv_jax.metrics.tracking import PROTOCOLS, TrackingEval, protocols_table, tracking_metrics
 from ssconv_jax.models.category import CategoryPoseNet
 from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
 from ssconv_jax.pipelines.category_task import category_task, make_category_predictor
@@ -34,10 +35,13 @@ from ssconv_jax.pipelines.tracking_task import (
 )
 from ssconv_jax.training.config import TrainConfig
 
-__all__ = ["TrackingRunConfig", "demo_tracking", "describe_tracking_eval", "evaluate_tracking",
-           "load_tracking_model", "train_tracking"]
+__all__ = ["EVAL_PROTOCOLS", "TrackingRunConfig", "demo_tracking", "describe_tracking_eval",
+           "evaluate_tracking", "load_tracking_model", "score_tracks", "tracking_table",
+           "train_tracking"]
 
 RESULTS_FILE = "tracking_results.json"
+#: what ``evaluate_tracking(protocol=...)`` takes: one of the metric protocols, or both
+EVAL_PROTOCOLS = ("both", *PROTOCOLS)
 
 
 @dataclass
@@ -131,16 +135,40 @@ def load_tracking_model(run_dir, which: str = "latest"):
 
 
 # ----------------------------------------------------------------------------- evaluation
+def score_tracks(tracks, protocol: str = "both") -> dict[str, TrackingEval]:
+    """The tracks scored under ``protocol`` (:data:`EVAL_PROTOCOLS`): {protocol name:
+    :class:`~ssconv_jax.metrics.tracking.TrackingEval`}, "exact" first when both."""
+    if protocol not in EVAL_PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {EVAL_PROTOCOLS}, got {protocol!r}")
+    names = PROTOCOLS if protocol == "both" else (protocol,)
+    return {name: tracking_metrics(tracks, protocol=name) for name in names}
+
+
+def tracking_table(evals: dict[str, TrackingEval]) -> str:
+    """The printed table of :func:`score_tracks`: one protocol's table, or the protocols side by
+    side (the frame counts are the first protocol's; 6pack also scores each first frame)."""
+    if len(evals) == 1:
+        (name, ev), = evals.items()
+        return f"protocol {name}:\n{ev.table()}"
+    return (protocols_table(evals) + "\n(exact: ours, inclusive thresholds, predicted box; 6pack: "
+            "6-PACK benchmark.py, legacy IoU with the ground-truth box for both, strict <, mug "
+            "never symmetric, first frames scored)")
+
+
 def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "latest",
-                      seed: int = 0, overwrite: bool = False) -> dict:
+                      seed: int = 0, overwrite: bool = False, protocol: str = "both") -> dict:
     """Track every object of every video of a NOCS split (6-PACK protocol: the first frame's
     ground truth plus +-init_noise_m) and score the tracks of the trained classes (or of
-    ``objects``). Writes ``tracking_results.json`` into ``out_dir`` (default:
+    ``objects``) under ``protocol`` ("exact": ours, "6pack": 6-PACK's benchmark.py, "both":
+    side by side; :mod:`ssconv_jax.metrics.tracking`). Writes ``tracking_results.json`` (its
+    "metrics": {protocol: metrics}) into ``out_dir`` (default:
     :func:`~ssconv_jax.pipelines.driver.eval_folder`; results already there are replaced only
-    with ``overwrite``, else FileExistsError before anything is computed); returns {"metrics",
-    "table", "summary"}.
+    with ``overwrite``, else FileExistsError before anything is computed); returns {"metrics":
+    {protocol: TrackingEval}, "table", "summary"}.
     ``which`` defaults to "latest": a tracking run has no validation to pick a best one."""
+    if protocol not in EVAL_PROTOCOLS:  # before the tracking, not after it
+        raise ValueError(f"protocol: expected one of {EVAL_PROTOCOLS}, got {protocol!r}")
     model, variables, config = load_tracking_model(run_dir, which)
     known = set(model.object_ids)
     want = set(objects) if objects else known
@@ -158,11 +186,12 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     res = track_dataset(pred, ds, model.object_ids, model.encoder.n_points, config.track_batch, seed=seed,
                         progress=progress, init_noise_m=config.init_noise_m, enlarge=config.enlarge)
     tracks = [t for t in res["tracks"] if t["class_id"] in want]
-    metrics = tracking_metrics(tracks)
+    evals = score_tracks(tracks, protocol)
     summary = {"fps": res["fps"], "objects_per_second": res["objects_per_second"],
-               "frames": res["frames"], "tracks": len(tracks), "metrics": metrics.to_dict()}
+               "frames": res["frames"], "tracks": len(tracks),
+               "metrics": {name: ev.to_dict() for name, ev in evals.items()}}
     write_json(out_dir / RESULTS_FILE, summary)
-    return {"metrics": metrics, "table": metrics.table(), "summary": summary}
+    return {"metrics": evals, "table": tracking_table(evals), "summary": summary}
 
 
 def describe_tracking_eval(out: dict, title: str) -> str:
@@ -178,7 +207,8 @@ def describe_tracking_eval(out: dict, title: str) -> str:
 def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
     out = evaluate_tracking(run_dir, dataset=test_root, progress=progress, overwrite=True)  # its own
     return Report(describe_tracking_eval(out, "held-out synthetic videos (unseen shapes, 6-PACK "
-                                              "protocol)"), {"evaluation": out["summary"]}, out)
+                                              "tracking; our and 6-PACK's metrics)"),
+                  {"evaluation": out["summary"]}, out)
 
 
 def demo_tracking(out_dir, config, *, progress: bool = True, overrides=None,

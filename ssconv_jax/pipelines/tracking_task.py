@@ -185,8 +185,10 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
     compiles once). The initial estimate is the first frame's ground truth with uniform
     +-``init_noise_m`` per translation axis. When a crop holds fewer than ``min_points`` points
     the estimate is kept. Returns {"tracks": [per-instance dict with class_id, pred_RTs (F-1, 4, 4),
-    pred_scales, gt_RTs, gt_scales, handle_visible, present (F-1,) bool], "seconds": time of
-    frames 1.. (crop + network + compose, excluding the first network call), "frames": F - 1}.
+    pred_scales, gt_RTs, gt_scales, handle_visible, present (F-1,) bool, init {pred_RT, gt_RT,
+    gt_scales}: the first frame's estimate and truth, which only the 6-PACK protocol scores],
+    "seconds": time of frames 1.. (crop + network + compose, excluding the first network call),
+    "frames": F - 1}.
     """
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 17]))
@@ -200,6 +202,9 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
         state.append({"inst_id": int(inst_id), "class_id": int(gt0.class_ids[k]), "R": R,
                       "t": t + rng.uniform(-init_noise_m, init_noise_m, 3),
                       "size": s * np.asarray(gt0.scales[k]), "rows": []})
+        st = state[-1]
+        st["init"] = {"pred_RT": compose_srt(st["R"], st["t"], np.linalg.norm(st["size"])),
+                      "gt_RT": np.asarray(gt0.RTs[k]), "gt_scales": np.asarray(gt0.scales[k])}
     if len(state) > batch_size:
         raise ValueError(f"batch_size: {batch_size} rows cannot hold the {len(state)} objects of "
                          f"{first.prefix}")
@@ -255,7 +260,7 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
                        "pred_scales": np.stack([r[1] for r in rows]),
                        "gt_RTs": np.stack([r[2] for r in rows]),
                        "gt_scales": np.stack([r[3] for r in rows]),
-                       "handle_visible": np.asarray([r[4] for r in rows])})
+                       "handle_visible": np.asarray([r[4] for r in rows]), "init": st["init"]})
     return {"tracks": tracks, "seconds": seconds, "frames": len(frames) - 1 - (1 if n_calls else 0)}
 
 

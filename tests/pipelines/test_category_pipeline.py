@@ -149,8 +149,13 @@ def test_tracking_train_and_evaluate(nocs_root, tmp_path):
     assert "tracks over" in rep.text and "frames/s" in rep.text
     res = json.loads((run / "eval" / f"{nocs_root.name}-real_test" / "tracking_results.json").read_text())
     assert res["fps"] > 0 and res["tracks"] > 0 and res == rep.summary
-    mean = res["metrics"]["mean"]
-    assert 0.0 <= mean["5deg5cm"] <= 100.0 and 0.0 <= mean["IoU25"] <= 100.0
+    assert sorted(res["metrics"]) == ["6pack", "exact"] and "5deg5cm exact" in rep.text
+    for name, m in res["metrics"].items():
+        assert m["protocol"] == name
+        assert 0.0 <= m["mean"]["5deg5cm"] <= 100.0 and 0.0 <= m["mean"]["IoU25"] <= 100.0
+    # 6pack also scores each track's first frame (the initial estimate)
+    assert res["metrics"]["6pack"]["mean"]["n_frames"] == (res["metrics"]["exact"]["mean"]["n_frames"]
+                                                          + res["tracks"])
 
 
 def test_category_one_stage_train_and_evaluate(nocs_root, tmp_path):

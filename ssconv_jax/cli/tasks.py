@@ -22,7 +22,8 @@ __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_pre
            "task_spec"]
 
 #: evaluate flags that only some tasks take: flag -> keyword of the task's ``evaluate``.
-EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which"}
+EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which",
+                    "--lost": "lost", "--protocol": "protocol"}
 
 
 def task_spec(name: str):
@@ -210,6 +211,7 @@ def add_task_parsers(sub) -> None:
                     "dataset / split, print the task's tables and write them under the run folder\n"
                     "(or --out; earlier results are kept unless --overwrite).",
         examples="  ssconv-jax evaluate --checkpoint runs/lm --dataset path/to/lm --split test\n"
+                 "  ssconv-jax evaluate --checkpoint runs/lm --lost fail   # BOP: lost = wrong\n"
                  "  ssconv-jax evaluate --checkpoint runs/cat --split real/test --iou legacy\n")
     p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
     p.add_argument("--dataset", help="BOP / NOCS root (default: the run's dataset)")
@@ -227,6 +229,14 @@ def add_task_parsers(sub) -> None:
     p.add_argument("--which", choices=("best", "latest"), default=None,
                    help="checkpoint to score: best (the best validation step; the latest where a "
                         "run has none) or latest (default: the task's)")
+    p.add_argument("--lost", choices=("exclude", "fail"), default=None,
+                   help="instance: samples whose mask selects no valid depth (lost detections) are "
+                        "counted in the results either way; exclude leaves them out of the "
+                        "accuracy (the DenseFusion / SS-Conv protocol, default), fail counts them "
+                        "as wrong (BOP)")
+    p.add_argument("--protocol", choices=("both", "exact", "6pack"), default=None,
+                   help="tracking: metric rules, ours (exact), 6-PACK's benchmark.py (6pack) or "
+                        "both side by side (default both)")
     p.add_argument("--out", help="folder for the result files (default: under the run folder)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the results of an earlier evaluation of the same dataset and "

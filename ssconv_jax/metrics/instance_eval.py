@@ -5,18 +5,26 @@ model-to-camera poses in metres, so the same loop scores a network, a baseline o
 
     result = evaluate_predictor(predict_fn, BopDataset(root, "test"), batch_size=8)
     print(result.table)
-    result.write_bop_csv("results.csv")
+    result.write_bop_csv(bop_csv_name("ssconvjax", "lm", "test"))  # ssconvjax_lm-test.csv
 
 Scoring follows notes/DATASETS.md: ADD (ADD-S for symmetric objects) over **all** the model's
 vertices (``ObjectSample.model_points``, not the ``n_model_points`` drawn for the batch), correct
 when the error is strictly below ``k * diameter``, accuracy per object and their mean.
+
+Lost detections (a sample whose mask selects no valid depth, so the network has no input) are
+kept as rows with ``predicted`` False. ``on_empty="exclude"`` leaves them out of the accuracy's
+denominator, as the original DenseFusion / SS-Conv evaluation does; ``on_empty="fail"`` counts
+them as wrong, as BOP does for a missing estimate. Either way the table has a ``lost`` column
+and the summary ``n_lost``.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -25,6 +33,7 @@ from tqdm.auto import tqdm
 
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.batching import BatchIterator
+from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES
 from ssconv_jax.data.sample import EmptySampleError, check_choice
 from ssconv_jax.metrics import pose as metrics
 
@@ -42,10 +51,12 @@ class EvalResult:
             sample had no estimate), diameter (metres), correct, r_err_deg, t_err_m, R (3, 3),
             t (3,) metres (NaN without estimate), score, time (seconds of predictor time
             attributed to the sample: its batch's time / valid rows), predicted (False for a
-            sample that got no estimate, see ``on_empty="fail"``).
-        per_object: :func:`ssconv_jax.metrics.pose.per_object_accuracy` of the rows.
+            lost sample, which got no estimate: see ``on_empty``).
+        per_object: :func:`ssconv_jax.metrics.pose.per_object_accuracy` of the scored rows
+            (all of them with ``on_empty="fail"``, the predicted ones otherwise), each object's
+            entry with ``lost`` added, and ``per_object["lost"]`` = {obj_id: lost samples}.
         mean_accuracy: mean of the per-object accuracies, in [0, 1].
-        table: Markdown table (:func:`ssconv_jax.metrics.pose.format_accuracy_table`).
+        table: Markdown table (:func:`format_eval_table`), with the lost samples per object.
         throughput: predictor timing (see :func:`evaluate_predictor`).
         config: the arguments of the run (batch_size, n_points, n_model_points, seed, k, ...).
         skipped: (scene_id, im_id, obj_id, gt_id) of samples dropped by ``on_empty="skip"``.
@@ -83,6 +94,9 @@ class EvalResult:
             "n_samples": len(self.rows),
             "n_without_estimate": len(self.rows) - len(pred),
             "n_skipped": len(self.skipped),
+            # lost: no valid depth under the mask (rows with predicted False, and skipped ones)
+            "n_lost": len(self.rows) - len(pred) + len(self.skipped),
+            "lost_mode": self.config.get("on_empty"),  # how they were scored
             "per_object": {str(o): dict(v) for o, v in self.per_object["per_object"].items()},
             "mean_error_m": stat(np.mean, err), "median_error_m": stat(np.median, err),
             "mean_r_err_deg": stat(np.mean, r_err), "median_r_err_deg": stat(np.median, r_err),
@@ -115,6 +129,32 @@ class EvalResult:
              "score": r["score"], "R": r["R"], "t": r["t"],
              "time": per_image[(r["scene_id"], r["im_id"])]}
             for r in self.rows if r["predicted"]])
+
+
+#: bop_toolkit's result file name: ``{method}_{dataset}-{split}[-{split_type}].csv``; its
+#: evaluation splits the name at "_" and "-", so the method has no "_", the dataset neither "_"
+#: nor "-", and none of the parts a ".".
+BOP_CSV_NAME = re.compile(r"^(?P<method>[^_.]+)_(?P<dataset>[^_.\-]+)-(?P<split>[^_.]+)\.csv$")
+
+
+def bop_csv_name(method: str, dataset: str, split: str) -> str:
+    """The results file name bop_toolkit accepts: ``<method>_<dataset>-<split>.csv``.
+
+    ``method`` loses its underscores and dots (bop_toolkit's rule for method names);
+    ``dataset`` is the dataset folder name (``lm``) and loses "_", "-" and "."; a split folder
+    ``<split>_<type>`` (``test_primesense``, ``train_pbr``) becomes ``<split>-<type>``, which is
+    how bop_toolkit names a split type. ValueError naming the argument when nothing is left."""
+    given = {"method": method, "dataset": dataset, "split": split}
+    parts = {"method": re.sub(r"[_.]", "", str(method)),
+             "dataset": re.sub(r"[_.\-]", "", os.path.basename(os.path.normpath(str(dataset)))),
+             "split": str(split).replace(".", "").replace("_", "-")}
+    for key, value in parts.items():
+        if not value.strip("-"):
+            raise ValueError(f"{key}: {given[key]!r} leaves nothing for the BOP file name")
+    name = f"{parts['method']}_{parts['dataset']}-{parts['split']}.csv"
+    if not BOP_CSV_NAME.match(name):
+        raise ValueError(f"split: {split!r} gives {name!r}, which bop_toolkit cannot parse")
+    return name
 
 
 def _as_sequence(samples_or_dataset):
@@ -219,9 +259,11 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
             of ``ObjectSample.model_points``.
         progress: tqdm progress bar over the samples.
         k: correct when ADD(-S) < k * diameter (strict).
-        on_empty: a sample whose mask selects no valid depth (``EmptySampleError``): "raise",
-            "skip" (not scored; listed in ``EvalResult.skipped``) or "fail" (scored as wrong,
-            without an estimate, as BOP counts a missing estimate).
+        on_empty: a lost sample, whose mask selects no valid depth (``EmptySampleError``):
+            "raise", "skip" (no row; listed in ``EvalResult.skipped``), "exclude" (a row with
+            ``predicted`` False, left out of the accuracy: the DenseFusion / SS-Conv protocol) or
+            "fail" (a row with ``predicted`` False, scored as wrong, as BOP counts a missing
+            estimate). "exclude" and "fail" need a reader (index and ``model()``).
         names: object names of the table (LineMOD names by default).
         rot_tol: predict_fn's R must satisfy |R R^T - I| <= rot_tol and det R > 0.
 
@@ -236,7 +278,7 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
         ValueError: an empty dataset or bad arguments (naming the argument), or a predict_fn
             output of the wrong shape, with NaN/inf, or with R not a rotation (naming predict_fn).
     """
-    check_choice("on_empty", on_empty, ("raise", "skip", "fail"))
+    check_choice("on_empty", on_empty, ("raise", "skip", "exclude", "fail"))
     for name, value in (("batch_size", batch_size), ("n_points", n_points),
                         ("n_model_points", n_model_points)):
         if int(value) != value or value <= 0:
@@ -296,15 +338,53 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
                          "to evaluate")
     rows = [slots[i] for i in sorted(slots)]
     throughput = _throughput(batch_times, time.perf_counter() - t_start)
-    per_object = metrics.per_object_accuracy([r["obj_id"] for r in rows],
-                                             [r["error"] for r in rows],
-                                             [r["diameter"] for r in rows], k)
+    scored = [r for r in rows if r["predicted"] or on_empty == "fail"]
+    if not scored:
+        raise ValueError(f"samples_or_dataset: all {len(rows)} samples were lost (no valid depth "
+                         f"under their masks) and on_empty={on_empty!r} excludes them; nothing "
+                         f"to score")
+    per_object = metrics.per_object_accuracy([r["obj_id"] for r in scored],
+                                             [r["error"] for r in scored],
+                                             [r["diameter"] for r in scored], k)
+    lost = Counter([r["obj_id"] for r in rows if not r["predicted"]]
+                   + [s[2] for s in skipped])
+    for o, entry in per_object["per_object"].items():
+        entry["lost"] = lost.get(o, 0)
+    per_object["lost"] = {int(o): int(n) for o, n in sorted(lost.items())}
     config = {"batch_size": batch_size, "n_points": int(n_points),
               "n_model_points": int(n_model_points), "seed": int(seed), "k": float(k),
               "on_empty": on_empty, "n_dataset": n}
     return EvalResult(rows=rows, per_object=per_object, mean_accuracy=per_object["mean"],
-                      table=metrics.format_accuracy_table(per_object, names), throughput=throughput,
+                      table=format_eval_table(per_object, rows, names, on_empty), throughput=throughput,
                       config=config, skipped=skipped)
+
+
+def format_eval_table(per_object: Mapping, rows: Sequence[Mapping],
+                      names: Mapping[int, str] | None, on_empty: str) -> str:
+    """The per-object ADD(-S) table (the layout of
+    :func:`~ssconv_jax.metrics.pose.format_accuracy_table`) with a ``lost`` column: n counts the
+    scored samples (lost ones included with ``on_empty="fail"``), mean error is over the
+    predicted ones, and an object whose samples were all lost and excluded gets a row of its own
+    (no accuracy). A last line says how lost samples were counted."""
+    names = LINEMOD_NAMES if names is None else names
+    k = per_object.get("k", 0.1)
+    lost = per_object.get("lost", {})
+    lines = [f"| id | object | n | lost | ADD(-S) < {k:g} d (%) | mean error (mm) |",
+             "|---:|---|---:|---:|---:|---:|"]
+    for o in sorted(set(per_object["per_object"]) | set(lost)):
+        errs = [r["error"] for r in rows if r["obj_id"] == o and r["predicted"]]
+        err = f"{1000 * float(np.mean(errs)):.1f}" if errs else "-"
+        v = per_object["per_object"].get(o)
+        acc, count = (f"{100 * v['accuracy']:.1f}", v["count"]) if v else ("-", 0)
+        lines.append(f"| {o} | {names.get(int(o), str(o))} | {count} | {lost.get(o, 0)} | "
+                     f"{acc} | {err} |")
+    lines.append(f"| | **mean** | | | **{100 * per_object['mean']:.1f}** | |")
+    if sum(lost.values()):
+        how = {"fail": "counted as wrong (in n)", "exclude": "excluded from n and the accuracy",
+               "skip": "skipped (no row)"}.get(on_empty, on_empty)
+        lines.append(f"\nlost: {sum(lost.values())} sample(s) whose mask selects no valid "
+                     f"depth, {how}")
+    return "\n".join(lines)
 
 
 def _throughput(batch_times: Sequence[tuple[float, int]], wall_s: float) -> dict:

@@ -204,9 +204,10 @@ def write_bop_csv(path: str | os.PathLike, rows: Sequence[Mapping]) -> None:
     Each row: scene_id, im_id, obj_id (int), score (float), R (3, 3) or 9 numbers (row-major),
     t (3,) **metres** (written in mm), time (seconds for the image, -1 if unknown). The file has
     the header ``scene_id,im_id,obj_id,score,R,t,time``; R and t are space-separated numbers.
+    Lines end in ``\\n`` as bop_toolkit writes them (csv's default would be CRLF).
     """
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
+        w = csv.writer(fh, lineterminator="\n")
         w.writerow(BOP_CSV_COLUMNS)
         for i, r in enumerate(rows):
             missing = [c for c in BOP_CSV_COLUMNS if c not in r and c != "time"]

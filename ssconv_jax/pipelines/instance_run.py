@@ -3,7 +3,7 @@
 =====================  =======================================================================
 ``train_instance``     BOP dataset -> trained run folder (checkpoints, log, plot, config)
 ``evaluate_instance``  run folder + any BOP dataset -> per-object ADD(-S) table, JSON, BOP CSV
-                       (in ``<run>/eval/<dataset>-<split>/``)
+                       (``<method>_<dataset>-<split>.csv``, in ``<run>/eval/<dataset>-<split>/``)
 ``predict_instance``   run folder + one cloud -> pose
 ``demo_instance``      synthetic data (generated if absent) -> train -> evaluate
 =====================  =======================================================================
@@ -25,8 +25,8 @@ from tqdm import tqdm
 from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.data.batching import choose_indices, collate, make_example
 from ssconv_jax.data.readers.bop import BopDataset
-from ssconv_jax.data.sample import EmptySampleError
-from ssconv_jax.metrics.instance_eval import evaluate_predictor
+from ssconv_jax.data.sample import EmptySampleError, check_choice
+from ssconv_jax.metrics.instance_eval import bop_csv_name, evaluate_predictor
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
@@ -45,12 +45,13 @@ from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, ob
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import load_run_config
 
-__all__ = ["MAX_DROPPED_FRACTION", "InstanceRunConfig", "demo_instance", "describe_instance_eval",
-           "evaluate_instance", "load_instance_model", "load_split", "predict_instance", "train_instance",
-           "trained_equivariance"]
+__all__ = ["BOP_METHOD", "MAX_DROPPED_FRACTION", "InstanceRunConfig", "demo_instance",
+           "describe_instance_eval", "evaluate_instance", "load_instance_model", "load_split",
+           "predict_instance", "train_instance", "trained_equivariance"]
 
 RESULTS_FILE = "results.json"
-BOP_CSV_FILE = "results_bop.csv"
+#: the method name of the BOP results file (``ssconvjax_<dataset>-<split>.csv``)
+BOP_METHOD = "ssconvjax"
 
 
 @dataclass
@@ -175,16 +176,23 @@ def load_instance_model(run_dir, which: str = "best"):
 def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "best",
                       n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
-                      overwrite: bool = False):
+                      overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD):
     """Score a trained run on a BOP split (default: the run's dataset and test split).
 
-    Writes ``results.json`` (summary + per-sample rows) and ``results_bop.csv`` into
-    ``out_dir`` (default: :func:`~ssconv_jax.pipelines.driver.eval_folder`, one folder per
-    dataset and split); results already there are replaced only with ``overwrite`` (else
-    FileExistsError, before anything is computed). Object names come from the dataset
-    (:func:`dataset_object_names`) unless ``names`` maps ids to names. ``samples`` are scored
-    instead of reading the split. Returns the EvalResult.
+    Writes ``results.json`` (summary + per-sample rows) and the BOP results CSV
+    ``<method>_<dataset>-<split>.csv`` (:func:`~ssconv_jax.metrics.instance_eval.bop_csv_name`;
+    its path is in ``results.json``'s ``config.bop_csv``) into ``out_dir`` (default:
+    :func:`~ssconv_jax.pipelines.driver.eval_folder`, one folder per dataset and split);
+    results already there are replaced only with ``overwrite`` (else FileExistsError, before
+    anything is computed). Object names come from the dataset (:func:`dataset_object_names`)
+    unless ``names`` maps ids to names. ``samples`` are scored instead of reading the split.
+
+    ``lost``: samples whose mask selects no valid depth are rows with ``predicted`` False and
+    counted in ``n_lost``; "exclude" (default, the DenseFusion / SS-Conv protocol) leaves them
+    out of the accuracy, "fail" (BOP) counts them as wrong. They are never in the CSV (a
+    missing line is what BOP counts as wrong). Returns the EvalResult.
     """
+    check_choice("lost", lost, ("exclude", "fail"))
     net, variables, config = load_instance_model(run_dir, which)
     known = set(config.model.object_ids)
     dataset = dataset or config.dataset
@@ -195,25 +203,42 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
         raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
     if samples is None and dataset is None:
         raise ValueError("dataset: the run has no dataset; give one")
-    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, BOP_CSV_FILE),
+    csv_name = bop_csv_name(method, dataset if dataset is not None else "samples", split)
+    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, csv_name),
                              out_dir=out_dir, overwrite=overwrite)
+    counts = None
     if samples is None:
-        samples = load_split(dataset, split, want, config.mask, progress)
+        # the reader itself, not load_split: lost samples must reach evaluate_predictor to be
+        # counted (load_split drops them)
+        samples = BopDataset(dataset, split, obj_ids=want, mask=config.mask)
+        counts = dict(samples.counts)
     if names is None:
         names = dataset_object_names(dataset) if dataset is not None else {}
     pred = make_predictor(net, variables, n_iter=n_iter)
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
-                             progress=progress, names={int(o): names.get(int(o), str(o)) for o in known})
+                             progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
+                             on_empty=lost)
+    res.config.update(bop_csv=str(out_dir / csv_name), dataset_counts=counts)
     res.to_json(out_dir / RESULTS_FILE)
-    res.write_bop_csv(out_dir / BOP_CSV_FILE)
+    res.write_bop_csv(out_dir / csv_name)
     return res
 
 
 def describe_instance_eval(res, title: str) -> str:
     """The printed evaluation: title line, per-object ADD(-S) table, inference speed."""
     tp = res.throughput
-    lines = [f"\n{title}: {len(res.rows)} samples, mean ADD(-S) accuracy {100 * res.mean_accuracy:.1f} %",
-             res.table]
+    n_lost = res.summary()["n_lost"]
+    lost = (f" ({n_lost} lost: no valid depth under the mask; --lost {res.config['on_empty']})"
+            if n_lost else "")
+    lines = [f"\n{title}: {len(res.rows)} samples{lost}, mean ADD(-S) accuracy "
+             f"{100 * res.mean_accuracy:.1f} %", res.table]
+    counts = res.config.get("dataset_counts") or {}
+    skipped = {k: v for k, v in counts.items() if k not in ("annotations", "read") and v}
+    if skipped:  # the reader's filters (objects, visibility, BOP test targets) left these out
+        lines.append(f"annotations read: {counts['read']} of {counts['annotations']} ("
+                     + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in skipped.items()) + ")")
+    if res.config.get("bop_csv"):
+        lines.append(f"BOP results file: {res.config['bop_csv']}")
     if tp.get("samples_per_s"):
         lines.append(f"inference: {tp['samples_per_s']:.1f} samples/s after the first batch "
                      f"(first batch incl. compilation {tp['first_batch_s']:.1f} s)")
@@ -223,7 +248,8 @@ def describe_instance_eval(res, title: str) -> str:
 def evaluation_summary(res) -> dict:
     """The JSON summary of an EvalResult (mean accuracy, per object, count, throughput)."""
     return {"mean_accuracy": res.mean_accuracy, "per_object": res.per_object,
-            "n_test": len(res.rows), "throughput": res.throughput}
+            "n_test": len(res.rows), "n_lost": res.summary()["n_lost"],
+            "throughput": res.throughput}
 
 
 # ----------------------------------------------------------------------------- prediction

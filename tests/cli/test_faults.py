@@ -29,8 +29,9 @@ from ssconv_jax.common.filelock import LOCK_FILE, folder_lock, lock_holder
 from ssconv_jax.data.io.errors import DatasetFormatError
 from ssconv_jax.data.readers.bop import BopDataset
 from ssconv_jax.data.synth.nocs_scenes import NocsSynthConfig, generate_nocs_dataset
+from ssconv_jax.metrics.instance_eval import bop_csv_name
 from ssconv_jax.pipelines.driver import eval_folder
-from ssconv_jax.pipelines.instance_run import InstanceRunConfig
+from ssconv_jax.pipelines.instance_run import BOP_METHOD, InstanceRunConfig
 from ssconv_jax.pipelines.run_config import restore_run
 from ssconv_jax.training.checkpoints import restore_checkpoint, save_checkpoint
 from ssconv_jax.training.recorder import SKIPPED_DIR, RunRecorder
@@ -253,10 +254,11 @@ def test_evaluate_refuses_to_overwrite_results(interrupted_run, tmp_path, capsys
     assert (folder / "results.json").read_text() == "earlier results\n"
     out = tmp_path / "elsewhere"
     out.mkdir()
-    (out / "results_bop.csv").write_text("earlier csv\n")
+    csv = out / bop_csv_name(BOP_METHOD, meta["dataset"], meta["test_split"])
+    csv.write_text("earlier csv\n")
     assert main(["evaluate", "--checkpoint", run, "--which", "latest", "--out", str(out)]) == 2
-    error_line(capsys, out / "results_bop.csv")
-    assert (out / "results_bop.csv").read_text() == "earlier csv\n"
+    error_line(capsys, csv)
+    assert csv.read_text() == "earlier csv\n"
 
 
 def test_predict_refuses_a_cloud_in_millimetres(interrupted_run, cli_dataset, tmp_path, capsys):

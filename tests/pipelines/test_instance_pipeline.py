@@ -4,15 +4,23 @@ dataset and split with the dataset's object names, and prediction from an RGB-D 
 dataset written by another tool chain. One tiny run (module fixture) serves all checks."""
 
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from PIL import Image
 
 from ssconv_jax.data.io.inputs import cloud_from_rgbd
 from ssconv_jax.data.readers.bop import BopDataset
-from ssconv_jax.pipelines.instance_run import InstanceRunConfig, predict_instance, train_instance
+from ssconv_jax.metrics.instance_eval import bop_csv_name
+from ssconv_jax.pipelines.instance_run import (
+    BOP_METHOD,
+    InstanceRunConfig,
+    predict_instance,
+    train_instance,
+)
 from ssconv_jax.pipelines.instance_task import InstanceBatches, dataset_object_names, vote_loss
 from ssconv_jax.pipelines.registry import get_task
 from ssconv_jax.pipelines.run_config import apply_overrides
@@ -168,7 +176,8 @@ def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign)
     test_dir = run_dir / "eval" / f"{foreign.name}-test"
     res = json.loads((test_dir / "results.json").read_text())
     assert len(res["rows"]) == 6 and all(np.isfinite(r["error"]) for r in res["rows"])
-    assert (test_dir / "results_bop.csv").exists() and rep.summary["n_test"] == 6
+    assert (test_dir / bop_csv_name(BOP_METHOD, foreign, "test")).exists()
+    assert rep.summary["n_test"] == 6 and rep.summary["n_lost"] == 0
     before = (test_dir / "results.json").read_text()
     spec.evaluate(run_dir, split="train", objects=(10,), which="latest", progress=False, batch_size=1)
     train_res = json.loads((run_dir / "eval" / f"{foreign.name}-train" / "results.json").read_text())
@@ -176,6 +185,25 @@ def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign)
     assert (test_dir / "results.json").read_text() == before  # another split: not overwritten
     with pytest.raises(ValueError, match="objects"):
         spec.evaluate(run_dir, objects=(5,), which="latest", progress=False)
+
+
+def test_evaluate_counts_lost_detections(runs, foreign, tmp_path):
+    root = tmp_path / "lostdata"
+    shutil.copytree(foreign, root)
+    for folder in ("mask", "mask_visib"):  # one annotation's masks emptied: a lost detection
+        path = sorted((root / "test").glob(f"*/{folder}/*.png"))[0]
+        Image.fromarray(np.zeros_like(np.asarray(Image.open(path)))).save(path)
+    spec = get_task("instance")
+    counts = {}
+    for lost in ("exclude", "fail"):
+        rep = spec.evaluate(runs["full"], dataset=str(root), split="test", which="latest",
+                            progress=False, batch_size=1, lost=lost, out_dir=tmp_path / lost)
+        doc = json.loads((tmp_path / lost / "results.json").read_text())
+        assert doc["summary"]["n_lost"] == rep.summary["n_lost"] == 1 and "1 lost" in rep.text
+        assert [r["predicted"] for r in doc["rows"]].count(False) == 1 and len(doc["rows"]) == 6
+        assert (tmp_path / lost / bop_csv_name(BOP_METHOD, root, "test")).exists()
+        counts[lost] = sum(v["count"] for v in doc["summary"]["per_object"].values())
+    assert counts == {"exclude": 5, "fail": 6}  # fail: the lost one is in the denominator
 
 
 def test_predict_from_an_rgbd_frame(runs, foreign):

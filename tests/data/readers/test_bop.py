@@ -25,7 +25,9 @@ SCENE = "test/000048"
 
 
 def test_reads_all_annotations(bop_fixture):
-    ds = BopDataset(bop_fixture, "test")
+    # the fixture's folder is named "lmo", for which bop_toolkit keeps its own symmetric list
+    # (test_bop_rules.py): here the symmetries of models_info.json are the ones under test
+    ds = BopDataset(bop_fixture, "test", symmetric_ids="models_info")
     assert len(ds) == 4
     seen = []
     for s in ds:

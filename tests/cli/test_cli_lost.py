@@ -1,0 +1,53 @@
+"""``ssconv-jax evaluate --lost exclude|fail``: the flag reaches the task's evaluate, is refused
+for tasks without lost detections, and the instance task takes it (no network is built)."""
+
+import inspect
+import json
+
+import pytest
+
+import ssconv_jax.pipelines.registry as registry
+from ssconv_jax.cli import main
+from ssconv_jax.pipelines.driver import Report
+from ssconv_jax.pipelines.instance_run import evaluate_instance
+
+
+def toy_run(monkeypatch, tmp_path, evaluate):
+    spec = registry.TaskSpec("toy", object, {}, None, evaluate, None, None)
+    monkeypatch.setitem(registry.TASKS, "toy", spec)
+    run = tmp_path / "toy_run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"meta": {"task": "toy"}}))
+    return str(run)
+
+
+def test_lost_flag_reaches_evaluate(monkeypatch, tmp_path, capsys):
+    calls = []
+
+    def evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True,
+                 lost="exclude"):
+        calls.append(lost)
+        return Report("toy table", {})
+
+    run = toy_run(monkeypatch, tmp_path, evaluate)
+    assert main(["evaluate", "--checkpoint", run, "--lost", "fail"]) == 0
+    assert main(["evaluate", "--checkpoint", run]) == 0  # not given: the task's default
+    assert calls == ["fail", "exclude"]
+    assert main(["evaluate", "--checkpoint", run, "--lost", "drop"]) == 2
+    assert "--lost" in capsys.readouterr().err
+
+
+def test_lost_flag_is_refused_where_the_task_has_no_lost_detections(monkeypatch, tmp_path, capsys):
+    def evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True):
+        return Report("toy table", {})
+
+    run = toy_run(monkeypatch, tmp_path, evaluate)
+    assert main(["evaluate", "--checkpoint", run, "--lost", "fail"]) == 2
+    assert "--lost does not apply to toy runs" in capsys.readouterr().err
+
+
+def test_instance_evaluate_takes_lost_and_checks_it_first(tmp_path):
+    params = inspect.signature(registry.get_task("instance").evaluate).parameters
+    assert params["lost"].default == "exclude"
+    with pytest.raises(ValueError, match="lost"):  # before the (absent) run is opened
+        evaluate_instance(tmp_path / "no_run", lost="drop")

@@ -106,6 +106,9 @@ def main() -> None:
                                    "one under --work)")
     ap.add_argument("--work", default="/tmp/ssconv_rotation", help="data and run folders")
     ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--append", action="store_true",
+                    help="keep the rows of other backbone/head pairs from the existing result "
+                         "file (same mode and tag; each row records its own date and load)")
     args = ap.parse_args()
 
     from ssconv_jax.pipelines.instance_run import evaluate_instance, load_split, train_instance
@@ -136,6 +139,16 @@ def main() -> None:
     test_b = rotate_samples(test_a, seed=0)
     log(f"{len(train_s)} training clouds; {len(test_a)} test clouds, (b) = the same rotated")
 
+    tag = (f"_{mode_name}" if mode_name != "quick" else "") + args.tag
+    base = os.path.join(RESULTS, f"rotation_generalization{tag}")
+    if args.append and os.path.exists(base + ".json"):
+        with open(base + ".json") as fh:
+            old = json.load(fh)
+        if old["config"]["steps"] != steps or old["config"]["batch"] != batch:
+            raise SystemExit(f"--append: {base}.json has another budget ({old['config']['steps']} x "
+                             f"{old['config']['batch']}); rows must share one")
+        res["rows"] = [r for r in old["rows"] if (r["variant"], r["head"]) not in
+                       {(v, h) for v in variants for h in heads}]
     for v in variants:
         for h in heads:
             name = f"{NAMES[v]} + {HEADS[h]} head"
@@ -158,14 +171,15 @@ def main() -> None:
                    "per_object_b": acc["b"]["per_object"],
                    "kept": acc["b"]["add_s"] / acc["a"]["add_s"] if acc["a"]["add_s"] else None,
                    "step_median_s": _step_time(rows), "train_seconds": t_train,
-                   "compile_count": summ.get("compile_count"), "run_dir": run_dir}
+                   "compile_count": summ.get("compile_count"), "run_dir": run_dir,
+                   "date": datetime.datetime.now().isoformat(timespec="seconds"),
+                   "loadavg": list(os.getloadavg())}
             res["rows"].append(row)
             log(f"  {name:28s} (a) {row['add_s_a']:5.1f} %  (b) {row['add_s_b']:5.1f} %  "
                 f"{row['step_median_s'] or float('nan'):.2f} s/step, trained in {t_train:.0f} s")
     res["machine"]["loadavg_end"] = list(os.getloadavg())
-    tag = (f"_{mode_name}" if mode_name != "quick" else "") + args.tag
+    res["rows"].sort(key=lambda r: (list(NAMES).index(r["variant"]), list(HEADS).index(r["head"])))
     os.makedirs(RESULTS, exist_ok=True)
-    base = os.path.join(RESULTS, f"rotation_generalization{tag}")
     with open(base + ".json", "w") as fh:
         json.dump(res, fh, indent=1, default=float)
     md = table_md(res)

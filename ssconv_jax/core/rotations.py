@@ -32,10 +32,23 @@ def _normalize(v, eps=_EPS):
 def gram_schmidt(a, b):
     """Rotation (..., 3, 3) whose first two columns span (a, b): e1 = a/|a|, e2 = the part of b
     orthogonal to e1, normalised, e3 = e1 x e2. Commutes with rotations: GS(Qa, Qb) = Q GS(a, b)."""
-    e1 = _normalize(a)
-    e2 = _normalize(b - jnp.sum(e1 * b, axis=-1, keepdims=True) * e1)
+    e1 = _unit_or(a, jnp.asarray([1.0, 0.0, 0.0], a.dtype))
+    # the axis least aligned with e1 (never parallel to it) completes a degenerate b
+    axes = jnp.eye(3, dtype=a.dtype)
+    fallback = jnp.cross(e1, axes[jnp.argmin(jnp.abs(e1), axis=-1)])
+    e2 = _unit_or(b - jnp.sum(e1 * b, axis=-1, keepdims=True) * e1, fallback)
     e3 = jnp.cross(e1, e2)
     return jnp.stack([e1, e2, e3], axis=-1)
+
+
+def _unit_or(v, fallback, tiny=1e-12):
+    """v / |v|, or ``fallback`` / |fallback| where |v|^2 <= tiny (a vanishing or parallel vote
+    mean, which an untrained or degenerate head can produce): the result is always a rotation,
+    exactly equivariant wherever the input is not degenerate."""
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = n2 > tiny
+    safe = jnp.where(ok, v, fallback)
+    return safe / jnp.sqrt(jnp.sum(safe * safe, axis=-1, keepdims=True) + _EPS)
 
 
 def rotation_from_6d(x):

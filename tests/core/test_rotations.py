@@ -68,3 +68,15 @@ def test_rotate_features_agrees_with_d_from_matrix_and_round_trips():
     # l = 1 is (x, y, z): D^1(R) = R
     vec = rotate(f[..., 2:5], "1x1o", Q[:, None])
     np.testing.assert_allclose(np.asarray(vec), np.einsum("bij,bnj->bni", Q, f[..., 2:5]), atol=1e-5)
+
+
+def test_gram_schmidt_is_a_rotation_for_degenerate_votes():
+    """A vanishing or parallel vote mean (an untrained head, a head on scalar features) still
+    gives a rotation: a fallback axis completes the frame instead of a non-unit column."""
+    cases = [([1, 2, 3], [2, 4, 6]), ([0, 0, 0], [0, 1, 0]), ([1e-9, 0, 0], [0, 1e-9, 0]),
+             ([0, 0, 0], [0, 0, 0]), ([0, 0, 2], [0, 0, -1e-8])]
+    R = np.asarray(gram_schmidt(jnp.asarray([c[0] for c in cases], jnp.float32),
+                                jnp.asarray([c[1] for c in cases], jnp.float32)))
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+    np.testing.assert_allclose(R[0, :, 0], np.asarray([1, 2, 3]) / np.sqrt(14), atol=1e-6)  # e1 kept

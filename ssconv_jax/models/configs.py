@@ -216,6 +216,23 @@ class SteeringConfig(ConfigMixin):
         return st, dl
 
 
+class _PoseParts:
+    """What both pose configs derive from their parts (encoder, head, steering)."""
+
+    @property
+    def two_stage(self) -> bool:
+        return self.steering is not None
+
+    @property
+    def stage2_head(self) -> HeadConfig:
+        """The refinement stage's head config (``steering.head``, else ``head``)."""
+        return (self.steering.head if self.steering else None) or self.head
+
+    def with_capacities(self, input_capacity=None, levels=None, steer=None, dilate=None):
+        """A copy with the capacities that are None here set to these (measured) values."""
+        return _with_capacities(self, input_capacity, levels, steer, dilate)
+
+
 def _check_pose_parts(cfg, owner: str) -> None:
     if not cfg.object_ids:
         raise ConfigError(f"{owner}.object_ids: need at least one id")
@@ -228,7 +245,7 @@ def _check_pose_parts(cfg, owner: str) -> None:
 
 
 @dataclass(frozen=True)
-class InstancePoseConfig(ConfigMixin):
+class InstancePoseConfig(ConfigMixin, _PoseParts):
     """An :class:`~ssconv_jax.models.instance.InstancePoseNet`: object_ids (one head slot each),
     the encoder, the heads, and Feature-Steering (None: one stage)."""
 
@@ -241,26 +258,13 @@ class InstancePoseConfig(ConfigMixin):
         _check_pose_parts(self, "InstancePoseConfig")
 
     @property
-    def two_stage(self) -> bool:
-        return self.steering is not None
-
-    @property
-    def stage2_head(self) -> HeadConfig:
-        """The refinement stage's head config (``steering.head``, else ``head``)."""
-        return (self.steering.head if self.steering else None) or self.head
-
-    @property
     def steer_voxel_sizes(self) -> tuple[float, ...]:
         v0 = (self.steering.voxel_size if self.steering else None) or self.encoder.voxel_size
         return tuple(v0 * s for s in self.encoder.level_strides)
 
-    def with_capacities(self, input_capacity=None, levels=None, steer=None, dilate=None):
-        """A copy with the capacities that are None here set to these (measured) values."""
-        return _with_capacities(self, input_capacity, levels, steer, dilate)
-
 
 @dataclass(frozen=True)
-class CategoryPoseConfig(ConfigMixin):
+class CategoryPoseConfig(ConfigMixin, _PoseParts):
     """A :class:`~ssconv_jax.models.category.CategoryPoseNet` (pose + size + NOCS).
 
     object_ids: the NOCS class ids it predicts. encoder / head / steering: as for instance pose.
@@ -299,15 +303,6 @@ class CategoryPoseConfig(ConfigMixin):
         object.__setattr__(self, "sigma_clip", (lo, hi))
 
     @property
-    def two_stage(self) -> bool:
-        return self.steering is not None
-
-    @property
-    def stage2_head(self) -> HeadConfig:
-        """The refinement stage's head config (``steering.head``, else ``head``)."""
-        return (self.steering.head if self.steering else None) or self.head
-
-    @property
     def size_refs(self) -> np.ndarray:
         """(n_classes, 3) reference sizes, metres."""
         if isinstance(self.size_ref, float):
@@ -324,10 +319,6 @@ class CategoryPoseConfig(ConfigMixin):
     def steer_scale(self) -> float:
         """Length unit of the stage-2 heads' positions and offsets (in units of sigma)."""
         return 0.5 * self.encoder.grid * self.steer_voxel_sizes[0]
-
-    def with_capacities(self, input_capacity=None, levels=None, steer=None, dilate=None):
-        """A copy with the capacities that are None here set to these (measured) values."""
-        return _with_capacities(self, input_capacity, levels, steer, dilate)
 
 
 def _with_capacities(cfg, input_capacity, levels, steer, dilate):

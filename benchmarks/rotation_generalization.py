@@ -199,12 +199,22 @@ def table_md(res: dict) -> str:
              f"{c['mode']['model']['n_points']} points. Trained on LineMOD-like views; (a) held-out "
              f"views of that distribution, (b) the same test clouds under uniform random rotations.",
              "",
-             "| backbone + head | ADD(-S) (a) % | ADD(-S) (b) % | (b) / (a) | train s/step |",
-             "|---|---|---|---|---|"]
+             "| backbone + head | ADD(-S) (a) % | ADD(-S) (b) % | (b) / (a) | train s/step | load |",
+             "|---|---|---|---|---|---|"]
     for r in res["rows"]:
         kept = f"{100 * r['kept']:.0f} %" if r["kept"] is not None else "-"
         step = r["step_median_s"] or float("nan")
-        lines.append(f"| {r['name']} | {r['add_s_a']:.1f} | {r['add_s_b']:.1f} | {kept} | {step:.2f} |")
+        load = f"{r['loadavg'][0]:.1f}" if r.get("loadavg") else "-"
+        lines.append(f"| {r['name']} | {r['add_s_a']:.1f} | {r['add_s_b']:.1f} | {kept} | {step:.2f} "
+                     f"| {load} |")
+    lines += ["", "s/step is the median over the run's log windows on a shared machine (load: the "
+              "1-minute load average when the row finished); compare accuracies, not step times, "
+              "across rows."]
+    if any(r["variant"] == "sp" and r["head"] == "equivariant" for r in res["rows"]):
+        lines += ["", "SP-Conv + equivariant head: SP-Conv features are scalars (0e), so the only "
+                  "vector the equivariant head sees is each point's position; its rotation votes "
+                  "are all parallel to it and cannot determine an orientation (structurally 0 %, "
+                  "not a training failure)."]
     if not any(r["variant"] in ("st", "dense") for r in res["rows"]):
         lines += ["", "ST-Conv and Dense-Conv rows need a GPU (their dense 3D convolutions cost "
                   "6-20 s per step on this CPU): run with `--variants ss,sp,st,dense` there."]

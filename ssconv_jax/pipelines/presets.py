@@ -6,9 +6,9 @@ generate for it (:class:`BopDemoData` or :class:`NocsDemoData`).
 ``instance_cpu``   <= 15 min on 2 cores: 4 objects (a symmetric can, camera, duck, stapler),
                    LineMOD-like views (camera above the object, in-plane rotation +-30 deg, as on
                    a table), 256-point clouds on a 32^3 grid of 1 cm voxels, the MLP head (it
-                   exploits the view prior and learns fastest in this budget; see the README for
-                   the measured comparison with the equivariant head), two stages with
-                   Feature-Steering refining the two finest levels.
+                   exploits the view prior and learns fastest in this budget: measured 48.8 %
+                   mean ADD(-S) with the equivariant head against 73-78 % with the MLP; see the
+                   README), two stages with Feature-Steering refining the two finest levels.
 ``instance_gpu``   all 12 objects over the full view sphere, the paper's clouds (1024 points,
                    64^3 grid of 5 mm voxels), the equivariant head, all levels steered, 30k steps.
 ``category_cpu``   <= 15 min on 2 cores (data included): NOCS-style scenes, 256-point clouds on a
@@ -16,10 +16,13 @@ generate for it (:class:`BopDemoData` or :class:`NocsDemoData`).
                    two finest levels refined by Feature-Steering; 24 training shapes per class
                    (the test scenes use 3 others): with the generator's default 6 the network
                    learnt its training shapes (92.7 % within 10 deg 5 cm on held-out
-                   training-scene frames) far better than unseen ones.
+                   training-scene frames) far better than unseen ones. The MLP head: the
+                   equivariant one reached 5deg5cm 4.6 / 10deg5cm 19.0 mAP against 27.0 / 42.1.
 ``tracking_cpu``   <= 15 min on 2 cores: NOCS-style videos (40-frame test videos), the one-stage
                    tracking net; 6 training shapes per class — measured with 24 it tracked worse
-                   in the same 800 steps (5deg5cm 27.0 vs 52.4 on the same test videos).
+                   in the same 800 steps (5deg5cm 27.0 vs 52.4 on the same test videos). The MLP
+                   head: the input is already in the previous box's frame, a prior an
+                   equivariant head cannot use (it reached 5deg5cm 5.0 against 52.4).
 =================  ==============================================================================
 """
 

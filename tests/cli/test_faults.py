@@ -475,7 +475,8 @@ def run_cases(pristine, tmp_path, n: int, seed: int = 17):
     for case in range(n):
         rng = np.random.default_rng([seed, case])
         kind = KINDS[case % len(KINDS)]
-        root = shutil.copytree(root0, tmp_path / f"case{case}")
+        # the copy keeps the dataset's folder name: it selects bop_toolkit's per-dataset rules
+        root = shutil.copytree(root0, tmp_path / f"case{case}" / os.path.basename(root0))
         rel, preserving = corrupt(root, rng, kind)
         cls, detail = outcome(root, rel, preserving, baseline)
         counts[f"{kind}: {cls}"] += 1
@@ -499,7 +500,7 @@ def test_random_corruptions_never_load_silently(pristine, tmp_path, record_prope
 def test_the_corruption_check_can_fail(pristine, tmp_path):
     """A valid but different depth image must be classified as a silent change."""
     root0, baseline = pristine
-    root = shutil.copytree(root0, tmp_path / "changed")
+    root = shutil.copytree(root0, tmp_path / "changed" / os.path.basename(root0))
     rel = os.path.join(SCENE, "depth", "000000.png")
     depth = np.array(Image.open(os.path.join(root, rel)))
     Image.fromarray((depth + 10).astype(np.uint16)).save(os.path.join(root, rel))

@@ -76,10 +76,11 @@ def test_equivariant_head_every_input_type_reaches_the_votes():
 
 def test_equivariant_head_is_equivariant_under_continuous_rotations():
     irreps, head, v, f, rel, idx, valid = _head()
-    out = head.apply(v, f, rel, idx, valid)
+    apply = jax.jit(head.apply)  # one compile for the four calls (eager e3nn is slow)
+    out = apply(v, f, rel, idx, valid)
     for k in range(3):
         Q = e3nn.rand_matrix(jax.random.PRNGKey(10 + k), ())
-        outQ = head.apply(v, f @ irreps.D_from_matrix(Q).T, rel @ Q.T, idx, valid)
+        outQ = apply(v, f @ irreps.D_from_matrix(Q).T, rel @ Q.T, idx, valid)
         err = float(jnp.abs(outQ - jnp.einsum("ij,bnkj->bnki", Q, out)).max())
         assert err < 1e-5 * max(1.0, float(jnp.abs(out).max())), err
     assert float(jnp.abs(out).max()) > 1e-3  # not trivially zero

@@ -50,11 +50,12 @@ def test_mlp_head_is_not_equivariant():
     assert errs.max() > 1e-2, errs  # the original's heads: a large, reported deviation
 
 
-@pytest.mark.parametrize("head", ["equivariant", "mlp"])
-def test_points_outside_the_grid_do_not_vote(head):
+def test_points_outside_the_grid_do_not_vote():
     """Two valid points 1 m either side of the centroid (the 0.32 m grid cannot hold them, and
-    the centroid does not move): the poses equal those with the two points marked invalid."""
-    _, variables, apply = tiny_net(head)
+    the centroid does not move): the poses equal those with the two points marked invalid. The
+    mask is the encoder's, shared by both heads (the equivariant one is tested: it failed too
+    before the fix)."""
+    _, variables, apply = tiny_net("equivariant")
     pts, rgb, valid, oi = batch_of([surface_cloud(2), surface_cloud(3)], [0, 1])
     c0 = pts[:, :-2].mean(1)
     pts[:, -2], pts[:, -1] = c0 + [1.0, 0, 0], c0 - [1.0, 0, 0]

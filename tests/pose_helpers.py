@@ -26,6 +26,8 @@ def nested(two_stage: bool = True, head: str | None = None, head_hidden=None, st
     enc = {k: kw.pop(k) for k in list(kw) if k in _ENCODER_KEYS}
     d = dict(kw, encoder=enc)
     d["head"] = {k: v for k, v in (("kind", head), ("hidden", head_hidden)) if v is not None}
+    if d["head"].get("kind", "equivariant") == "equivariant":
+        d["head"]["products"] = 4  # tiny type products: the tests' networks compile faster
     steer = {k: v for k, v in (("levels", steer_levels), ("n_iter", n_iter),
                                ("capacities", steer_capacities),
                                ("dilate_capacities", dilate_capacities)) if v is not None}

@@ -144,21 +144,27 @@ class HeadConfig(ConfigMixin):
     """Per-point vote heads. kind: "equivariant" (ours; e3nn layers with products of types,
     exactly equivariant) or "mlp" (the original's MLP on the feature channels as numbers).
     hidden: the hidden layers (irreps strings for "equivariant", widths for "mlp"; None: the
-    head's default). votes: how the rotation votes are averaged, "unit" (the original's) or
+    head's default). products: the equivariant head's multiplicity of each type product (None:
+    its default, 16). votes: how the rotation votes are averaged, "unit" (the original's) or
     "weighted" (by their length; see :func:`~ssconv_jax.models.heads.pose_from_votes`)."""
 
     kind: str = "equivariant"
     hidden: tuple | None = None
+    products: int | None = None
     votes: str = "unit"
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ConfigError(f"HeadConfig.kind: unknown {self.kind!r}; choose one of {sorted(HEADS)}")
+        if self.products is not None and (self.kind != "equivariant" or self.products < 1):
+            raise ConfigError(f"HeadConfig.products: an int >= 1 for the equivariant head only, got "
+                              f"{self.products!r} for {self.kind!r}")
         if self.votes not in VOTE_MODES:
             raise ConfigError(f"HeadConfig.votes: unknown {self.votes!r}; choose one of {VOTE_MODES}")
 
     def module_kwargs(self) -> dict:
-        return {} if self.hidden is None else {"hidden": tuple(self.hidden)}
+        kw = {} if self.hidden is None else {"hidden": tuple(self.hidden)}
+        return kw if self.products is None else {**kw, "products": self.products}
 
 
 @dataclass(frozen=True)

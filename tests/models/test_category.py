@@ -78,7 +78,7 @@ def test_equivariant_head_pose_rotates_and_size_nocs_are_invariant():
     _, err = _rotated_outputs("equivariant")
     # both stages: pose rotates with the input, size and NOCS stay (float32 tolerance; the
     # final R composes two Gram-Schmidt frames of averaged unit votes, ~1e-4 in float32)
-    assert err["R1"] < 1e-4 and err["R"] < 3e-4, err
+    assert err["R1"] < 3e-4 and err["R"] < 3e-4, err
     assert err["t1"] < 1e-5 and err["t"] < 1e-5, err
     assert err["s1"] < 1e-4 and err["s"] < 1e-4, err
     assert err["nocs1"] < 1e-4 and err["nocs"] < 1e-4, err

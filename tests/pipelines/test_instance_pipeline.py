@@ -35,7 +35,7 @@ TINY_RUN = {
     # two stages (Feature-Steering on level 0) on the cheapest backbone: l <= 1, two levels
     "model": {"encoder": {"backbone": {"name": "tiny_l1", "stages": [[[2, 2]], [[2, 2]]]},
                           "voxel_size": 0.01, "grid": 16, "n_points": 64},
-              "head": {"hidden": ["8x0e + 4x1o"]}, "steering": {"levels": [0]}},
+              "head": {"hidden": ["8x0e + 4x1o"], "products": 4}, "steering": {"levels": [0]}},
     "train": {"steps": 4, "batch_size": 2, "log_every": 1, "checkpoint_every": 2, "seed": 3},
     "n_model_points": 32,
     "val_fraction": 0.0,

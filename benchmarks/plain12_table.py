@@ -71,6 +71,13 @@ def _step_time(rows) -> float | None:
     return float(np.median(d)) if d else None
 
 
+def machine_info() -> dict:
+    """Where a benchmark ran: platform, CPUs, device, jax version and the load at its start."""
+    return {"platform": platform.platform(), "cpus": os.cpu_count(),
+            "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
+            "jax": jax.__version__, "loadavg_start": list(os.getloadavg())}
+
+
 def memory_bytes(fn, *args) -> dict:
     """XLA's memory analysis of the compiled ``fn(*args)`` (bytes)."""
     return memory_of(fn.lower(*args).compile())
@@ -147,9 +154,7 @@ def main() -> None:
     variants = [v for v in ORDER if v in args.variants.split(",")]
     res = {"benchmark": "plain12_table", "mode": mode_name,
            "date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
-                       "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
+           "machine": machine_info(),
            "config": {"mode": mode, "steps": steps, "batch": batch, "fps_batch": args.fps_batch,
                       "repeats": args.repeats, "head": "mlp", "two_stage": False},
            "variants": {}}

@@ -26,7 +26,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import shutil
 import sys
 import time
@@ -36,7 +35,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
-from plain12_table import _step_time, ensure_data  # noqa: E402
+from plain12_table import _step_time, ensure_data, machine_info  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 NAMES = {"ss": "SS-Conv", "sp": "SP-Conv", "st": "ST-Conv", "dense": "Dense-Conv"}
@@ -123,9 +122,7 @@ def main() -> None:
     heads = [h for h in HEADS if h in args.heads.split(",")]
     res = {"benchmark": "rotation_generalization", "mode": mode_name,
            "date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
-                       "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
+           "machine": machine_info(),
            "config": {"mode": mode, "steps": steps, "batch": batch, "seed": args.seed,
                       "votes": args.votes,
                       "two_stage": False, "test_b": "uniform SO(3) about the centroid, seed 0"},

@@ -13,7 +13,6 @@ inside functions.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import sys
 import traceback
 
@@ -23,6 +22,7 @@ from ssconv_jax.cli.errors import EXIT_INTERRUPTED, UsageError, exit_code, one_l
 from ssconv_jax.cli.selftest import add_selftest_parser
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
+from ssconv_jax.common.versions import package_version
 
 __all__ = ["ParseError", "build_parser", "main", "version_text"]
 
@@ -45,17 +45,10 @@ class _Parser(argparse.ArgumentParser):
         raise ParseError(self.prog, f"{message} (see `{self.prog} --help`)")
 
 
-def _package_version(name: str) -> str:
-    try:
-        return importlib.metadata.version(name)
-    except importlib.metadata.PackageNotFoundError:
-        return "not installed"
-
-
 def version_text() -> str:
     """``ssconv-jax <version> (jax ..., jaxlib ..., flax ...)``, read from the installed package
     metadata (jax itself is not imported)."""
-    deps = ", ".join(f"{n} {_package_version(n)}" for n in ("jax", "jaxlib", "flax"))
+    deps = ", ".join(f"{n} {package_version(n)}" for n in ("jax", "jaxlib", "flax"))
     return f"{PROG} {__version__} ({deps})"
 
 

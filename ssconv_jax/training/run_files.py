@@ -3,7 +3,8 @@
 All JSON goes through the package's one JSON policy (:mod:`ssconv_jax.common.jsonio`: strict JSON,
 non-finite floats written as null, atomic rewrites)::
 
-    config.json   {"train": TrainConfig.to_dict(), "meta": user meta}   (load_run_config)
+    config.json   {"train": TrainConfig.to_dict(), "meta": user meta, "versions": {package:
+                  version} of ssconv_jax, jax, jaxlib, flax, e3nn_jax, orbax}   (load_run_config)
     log.jsonl     one JSON object a line: {"step", "loss", "lr", "grad_norm", "samples_per_s",
                   "time", ...task metrics} and {"step", "eval": {...}}
     training.png  plot_log(log.jsonl)
@@ -23,6 +24,7 @@ from matplotlib.figure import Figure
 
 from ssconv_jax.common.config import ConfigError
 from ssconv_jax.common.jsonio import dumps, write_json
+from ssconv_jax.common.versions import package_versions
 from ssconv_jax.training.config import TrainConfig
 
 __all__ = ["CONFIG_FILE", "LOG_FILE", "PLOT_FILE", "load_run_config", "log_line", "plot_log", "read_log",
@@ -34,8 +36,10 @@ PLOT_FILE = "training.png"
 
 
 def save_run_config(out_dir: str | os.PathLike, config: TrainConfig, meta: Mapping[str, Any] | None) -> Path:
-    """Write ``out_dir/config.json`` = {"train": config, "meta": meta} atomically; returns its path."""
-    return write_json(Path(out_dir) / CONFIG_FILE, {"train": config.to_dict(), "meta": dict(meta or {})})
+    """Write ``out_dir/config.json`` = {"train": config, "meta": meta, "versions": the installed
+    versions that made it} atomically; returns its path."""
+    return write_json(Path(out_dir) / CONFIG_FILE, {"train": config.to_dict(), "meta": dict(meta or {}),
+                                                    "versions": package_versions()})
 
 
 def load_run_config(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, Any]]:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import ssconv_jax as sj
 from ssconv_jax.data.io.inputs import cloud_from_rgbd
 from ssconv_jax.data.readers.bop import BopDataset
 from ssconv_jax.metrics.instance_eval import bop_csv_name
@@ -157,8 +158,13 @@ def test_run_files(runs):
     lrs = [r["lr"] for r in log if "lr" in r]
     assert len(lrs) == 4 and all(lr == pytest.approx(0.01) for lr in lrs), lrs
     assert {"add1", "add2", "rot_deg", "trans_mm", "overflow"} <= set(log[0])
-    meta = json.loads((run_dir / "config.json").read_text())["meta"]
+    saved = json.loads((run_dir / "config.json").read_text())
+    meta = saved["meta"]
     assert meta["task"] == "instance"
+    # the run is stamped with what made it (issue 14): our version and the libraries'
+    assert saved["versions"]["ssconv_jax"] == sj.__version__
+    assert {"jax", "jaxlib", "flax", "e3nn_jax", "orbax-checkpoint"} <= set(saved["versions"])
+    assert "not installed" not in saved["versions"].values()
     assert meta["given"]["objects"] is None and meta["run"]["objects"] == [2, 10]  # resolved
     assert meta["run"]["train"]["decay_steps"] == meta["given"]["train"]["decay_steps"] == 0
     given, resolved = meta["given"]["model"]["encoder"], meta["run"]["model"]["encoder"]

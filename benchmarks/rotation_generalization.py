@@ -35,24 +35,19 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
-from plain12_table import _step_time, ensure_data, machine_info  # noqa: E402
+import plain12_table  # noqa: E402
+from plain12_table import RESULTS, _step_time, ensure_data, log, machine_info  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 NAMES = {"ss": "SS-Conv", "sp": "SP-Conv", "st": "ST-Conv", "dense": "Dense-Conv"}
 HEADS = {"equivariant": "equivariant", "mlp": "MLP"}
 
 MODES = {
+    # the CPU demo's data and grid, a budget the two sparse backbones afford on 2 cores
     "quick": dict(synth=dict(objects=(2, 4, 8, 11), n_train=250, n_test=40),
                   model=dict(n_points=256, grid=32, voxel_size=0.01),
                   train=dict(steps=500, batch_size=16, lr=0.01, decay_steps=200)),
-    "full": dict(synth=dict(objects=(2, 4, 8, 11), n_train=250, n_test=40),
-                 model=dict(n_points=1024, grid=64, voxel_size=0.005),
-                 train=dict(steps=3000, batch_size=32, lr=0.01, decay_steps=1000)),
+    "full": plain12_table.MODES["full"],  # the paper's clouds, as the Table 1 benchmark
 }
-
-
-def log(msg: str) -> None:
-    print(msg, flush=True)
 
 
 def random_rotations(n: int, seed: int) -> np.ndarray:

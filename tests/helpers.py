@@ -1,5 +1,7 @@
 """Small random sparse inputs shared by the tests (kept tiny: compile time dominates)."""
 
+import os
+
 import numpy as np
 
 import ssconv_jax as sj
@@ -33,3 +35,15 @@ def dense_conv(x, kernel):
     return jax.lax.conv_general_dilated(
         x[None], kernel, (1, 1, 1), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC")
     )[0]
+
+
+def file_tree(root) -> dict:
+    """{relative path: bytes} of every file under ``root`` (byte-level comparisons: a dataset
+    written twice, or proof that nothing was overwritten)."""
+    out = {}
+    for d, _, files in os.walk(root):
+        for f in files:
+            p = os.path.join(d, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, root)] = fh.read()
+    return out

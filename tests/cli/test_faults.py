@@ -38,6 +38,7 @@ from ssconv_jax.training.recorder import SKIPPED_DIR, RunRecorder
 from ssconv_jax.training.state import init_train_state
 from tests.cli.cli_helpers import TINY_SETS
 from tests.data.conftest import write_bop_fixture
+from tests.helpers import file_tree
 from tests.training.tiny_regression import TASK, assert_trees_equal, batch_fn, config
 
 # its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
@@ -61,17 +62,6 @@ def error_line(capsys, *culprits) -> str:
     for c in culprits:
         assert str(c) in errors[0], (c, errors[0])
     return errors[0]
-
-
-def tree_bytes(root) -> dict:
-    """{relative path: bytes} of every file under ``root`` (proves nothing was overwritten)."""
-    out = {}
-    for d, _, files in os.walk(root):
-        for f in files:
-            p = os.path.join(d, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, root)] = fh.read()
-    return out
 
 
 @pytest.fixture
@@ -205,34 +195,34 @@ SYNTH = ["--n-train", "0", "--n-test", "0", "--width", "64", "--height", "48", "
 def test_synth_into_an_existing_root_merges_or_refuses(tmp_path, capsys):
     root = tmp_path / "bop"
     assert main(["synth", str(root), "--objects", "2"] + SYNTH) == 0
-    first = tree_bytes(root / "models")
+    first = file_tree(root / "models")
     assert main(["synth", str(root), "--objects", "5"] + SYNTH) == 0
     info_path = root / "models" / "models_info.json"
     info = json.loads(info_path.read_text())
     assert sorted(info) == ["2", "5"]  # object 2 is kept: its scenes stay readable
-    assert tree_bytes(root / "models")["obj_000002.ply"] == first["obj_000002.ply"]
+    assert file_tree(root / "models")["obj_000002.ply"] == first["obj_000002.ply"]
     capsys.readouterr()
     # an id that would change meaning is refused before anything is written
     info["5"]["diameter"] = 1.0
     info_path.write_text(json.dumps(info))
-    before = tree_bytes(root)
+    before = file_tree(root)
     assert main(["synth", str(root), "--objects", "5"] + SYNTH) == 2
     error_line(capsys, info_path, "object 5 is already another object")
     # so is another camera (the frames written earlier would be described wrongly)
     assert main(["synth", str(root), "--objects", "2"] + SYNTH[:4] + ["--width", "32", "--height",
                                                                       "48", "--quiet"]) == 2
     error_line(capsys, root / "camera.json", "width 64 -> 32")
-    assert tree_bytes(root) == before
+    assert file_tree(root) == before
 
 
 def test_nocs_synth_refuses_to_change_a_model_of_an_earlier_run(tmp_path):
     cfg = NocsSynthConfig(train_models=1, test_models=1)
     generate_nocs_dataset(tmp_path, 0, 0, 1, seed=0, config=cfg, progress=False)
-    before = tree_bytes(tmp_path / "obj_models")
+    before = file_tree(tmp_path / "obj_models")
     with pytest.raises(DatasetFormatError, match=r"bottle_train_00\.obj: the dataset root holds "
                                                  r"another model"):
         generate_nocs_dataset(tmp_path, 0, 0, 1, seed=1, config=cfg, progress=False)
-    assert tree_bytes(tmp_path / "obj_models") == before
+    assert file_tree(tmp_path / "obj_models") == before
     generate_nocs_dataset(tmp_path, 0, 0, 1, seed=0, config=cfg, progress=False)  # the same: fine
     info = json.loads((tmp_path / "synth_info.json").read_text())
     assert [r["seed"] for r in info["earlier_runs"]] == [0]  # the earlier run's record is kept
@@ -300,7 +290,7 @@ def test_a_run_that_died_before_its_first_checkpoint_is_not_resumed(interrupted_
     run = copy_run(interrupted_run["run"], tmp_path)
     shutil.rmtree(os.path.join(run, "checkpoints"))  # as if it had died before saving any
     os.remove(os.path.join(bop, "models", "models_info.json"))
-    before = tree_bytes(run)
+    before = file_tree(run)
     # other settings (a fresh folder would take them) and a dataset that does not load: the error
     # is about the given dataset, so the saved config did not stand in for the given one
     argv = train_argv(bop, run, "train.lr=0.002")
@@ -309,7 +299,7 @@ def test_a_run_that_died_before_its_first_checkpoint_is_not_resumed(interrupted_
     assert len(lines) == 2 and lines[0].startswith("ssconv-jax train: warning: "), lines
     assert "that run saved no checkpoint; starting afresh with the given settings" in lines[0]
     assert "error: " in lines[1] and os.path.join(str(bop), "models", "models_info.json") in lines[1]
-    assert tree_bytes(run) == before
+    assert file_tree(run) == before
 
 
 def test_a_saved_config_is_validated_naming_config_json(interrupted_run, tmp_path, capsys):
@@ -367,14 +357,14 @@ def test_no_restorable_checkpoint_is_one_line(interrupted_run, tmp_path, capsys)
     run = copy_run(interrupted_run["run"], tmp_path)
     for step in os.listdir(os.path.join(run, "checkpoints")):
         _corrupt_step(os.path.join(run, "checkpoints", step))
-    before = tree_bytes(run)
+    before = file_tree(run)
     assert main(["evaluate", "--checkpoint", run, "--which", "latest", "--quiet"]) == 2
     error_line(capsys, os.path.join(run, "checkpoints"), "no checkpoint restores (step ")
     argv = list(interrupted_run["argv"])
     argv[argv.index("--out") + 1] = run
     assert main(argv) == 2
     error_line(capsys, "no checkpoint restores")
-    assert tree_bytes(run) == before
+    assert file_tree(run) == before
 
 
 # ----------------------------------------------------------------------------- property test

@@ -30,17 +30,6 @@ def synth_root(tmp_path_factory):
     return root
 
 
-def file_tree(root) -> dict:
-    """{relative path: bytes} of every file under ``root`` (byte-level dataset comparisons)."""
-    out = {}
-    for d, _, files in os.walk(root):
-        for f in files:
-            p = os.path.join(d, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, root)] = fh.read()
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # a real-spec BOP fixture (LM-O style: several objects per image), written without our writer
 

@@ -6,7 +6,8 @@ import os
 
 import numpy as np
 import pytest
-from conftest import SYNTH_OBJECTS, SYNTH_SEED, SYNTH_SIZE, file_tree
+from conftest import SYNTH_OBJECTS, SYNTH_SEED, SYNTH_SIZE
+from helpers import file_tree
 
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.data.readers.bop import BopDataset

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import file_tree
+from helpers import file_tree
 from PIL import Image
 
 from ssconv_jax.cli.errors import UsageError

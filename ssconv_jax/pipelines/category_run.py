@@ -34,7 +34,12 @@ from ssconv_jax.pipelines.category_task import (
 from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
-from ssconv_jax.pipelines.scaffold import collate_examples, fill_capacities, fill_size_priors
+from ssconv_jax.pipelines.scaffold import (
+    collate_examples,
+    fill_capacities,
+    fill_size_priors,
+    trained_objects,
+)
 from ssconv_jax.training.config import TrainConfig
 
 __all__ = ["CategoryRunConfig", "demo_category", "describe_category_eval", "evaluate_category",
@@ -159,11 +164,7 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
     with ``overwrite`` (else FileExistsError, before anything is computed). Returns {"eval",
     "legacy", "table", "legacy_table", "summary"}."""
     model, variables, config = load_category_model(run_dir, which)
-    known = set(model.object_ids)
-    want = set(objects) if objects else known
-    missing = sorted(want - known)
-    if missing:
-        raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+    want = trained_objects(objects, model.object_ids, run_dir)
     dataset = dataset or config.dataset
     split = split or config.test_split
     if samples is None and dataset is None:

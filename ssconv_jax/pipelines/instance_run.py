@@ -41,7 +41,7 @@ from ssconv_jax.pipelines.instance_task import (
     pose_equivariance_error,
 )
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
-from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, object_index
+from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, object_index, trained_objects
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import load_run_config
 
@@ -197,10 +197,7 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     known = set(config.model.object_ids)
     dataset = dataset or config.dataset
     split = split or config.test_split
-    want = tuple(objects) if objects else tuple(sorted(known))
-    missing = sorted(set(want) - known)
-    if missing:
-        raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+    want = trained_objects(objects, known, run_dir)
     if samples is None and dataset is None:
         raise ValueError("dataset: the run has no dataset; give one")
     csv_name = bop_csv_name(method, dataset if dataset is not None else "samples", split)

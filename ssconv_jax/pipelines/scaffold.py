@@ -37,7 +37,7 @@ from ssconv_jax.pipelines.capacity import measure_capacities
 
 __all__ = ["StepBatches", "add_model_inputs", "augment", "check_overflow", "checked_predictor",
            "collate_examples", "eval_apply", "fill_capacities", "fill_size_priors", "object_index",
-           "objects_of", "split_train_val"]
+           "objects_of", "split_train_val", "trained_objects"]
 
 
 def split_train_val(samples: Sequence, fraction: float, seed: int) -> tuple[list, list]:
@@ -215,3 +215,15 @@ def check_overflow(step: int, metrics) -> None:
             f"step {step}: a cloud needed more rows than a level capacity of the network; "
             "rerun with larger capacities (model.encoder.level_capacities / model.steering.capacities / "
             "dilate_capacities) or a larger capacity margin")
+
+
+def trained_objects(objects, known, run_dir) -> tuple[int, ...]:
+    """The object (class) ids an evaluation asks for: ``objects`` (None: every trained one,
+    sorted), each of which the run in ``run_dir`` must know (``known``), else ValueError naming
+    the missing ones."""
+    known = set(known)
+    want = tuple(objects) if objects else tuple(sorted(known))
+    missing = sorted(set(want) - known)
+    if missing:
+        raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+    return want

@@ -26,7 +26,7 @@ from ssconv_jax.pipelines.category_task import category_task, make_category_pred
 from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
-from ssconv_jax.pipelines.scaffold import fill_capacities
+from ssconv_jax.pipelines.scaffold import fill_capacities, trained_objects
 from ssconv_jax.pipelines.tracking_task import (
     TrackingBatches,
     load_tracking_samples,
@@ -170,11 +170,7 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     if protocol not in EVAL_PROTOCOLS:  # before the tracking, not after it
         raise ValueError(f"protocol: expected one of {EVAL_PROTOCOLS}, got {protocol!r}")
     model, variables, config = load_tracking_model(run_dir, which)
-    known = set(model.object_ids)
-    want = set(objects) if objects else known
-    missing = sorted(want - known)
-    if missing:
-        raise ValueError(f"objects: {missing} were not trained in {run_dir} ({sorted(known)})")
+    want = trained_objects(objects, model.object_ids, run_dir)
     dataset = dataset or config.dataset
     split = split or config.test_split
     if dataset is None:

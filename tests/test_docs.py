@@ -81,6 +81,7 @@ def test_relative_links_and_module_paths_exist(name):
         assert (ROOT / ref).exists(), f"{name}: names {ref}, which does not exist"
 
 
+@pytest.mark.slow  # ~30 s of compile; custom BackboneSpecs are tested in tests/models too
 def test_adding_a_backbone_guide_runs():
     """The guide's python blocks, in order, in a fresh process (it registers a backbone name)."""
     blocks = re.findall(r"```python\n(.*?)```", (DOCS / "adding_a_backbone.md").read_text(), re.S)

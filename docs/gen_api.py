@@ -54,10 +54,12 @@ MODULES = [
     ("ssconv_jax.data.synth.bop_scenes", "synthetic RGB-D frames in the BOP layout"),
     ("ssconv_jax.data.readers.bop", "BOP dataset reader"),
     ("ssconv_jax.data.readers.linemod", "DenseFusion LineMOD reader"),
+    ("ssconv_jax.data.readers.layout", "which layout a dataset root holds (BOP, DenseFusion) and its reader"),
     ("ssconv_jax.data.sample", "object samples and back-projection"),
     ("ssconv_jax.data.batching", "fixed-size point sets and batches"),
     ("ssconv_jax.data.io.inputs", "cloud files, RGB-D clouds, pose JSON"),
     ("ssconv_jax.data.synth.meshes", "the procedural object library"),
+    ("ssconv_jax.data.synth.user_models", "a user's own BOP models for the scene writer"),
 ]
 
 

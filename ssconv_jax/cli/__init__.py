@@ -1,9 +1,10 @@
 """The ``ssconv-jax`` command.
 
-Each subcommand module (``selftest``, ``synth``, ``config``, ``tasks``) registers its parsers
-through an ``add_*_parser(subparsers)`` function; this file wires them together and turns
-failures into exit statuses (:mod:`ssconv_jax.cli.errors`): a user error prints one line and
-exits 2 (``--debug``: the traceback instead), Ctrl-C exits 130, a bug prints its traceback.
+Each subcommand module (``selftest``, ``synth``, ``config``, ``tasks``, ``predict``,
+``export``) registers its parsers through an ``add_*_parser(subparsers)`` function; this file
+wires them together and turns failures into exit statuses (:mod:`ssconv_jax.cli.errors`): a
+user error prints one line and exits 2 (``--debug``: the traceback instead), Ctrl-C exits 130,
+a bug prints its traceback.
 
 Importing the CLI and ``ssconv-jax --help`` stay cheap: the command functions import the heavy
 modules (jax, the pipelines) when they run. This package is the only place where imports sit
@@ -19,6 +20,10 @@ import traceback
 from ssconv_jax import __version__
 from ssconv_jax.cli.config import add_config_parser
 from ssconv_jax.cli.errors import EXIT_INTERRUPTED, UsageError, exit_code, one_line, one_line_warnings
+from ssconv_jax.cli.export import add_export_parser
+from ssconv_jax.cli.nocs import add_nocs_parser
+from ssconv_jax.cli.predict import add_predict_parser
+from ssconv_jax.cli.score import add_score_parser
 from ssconv_jax.cli.selftest import add_selftest_parser
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
@@ -82,7 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_selftest_parser(sub)
     add_synth_parser(sub)
     add_task_parsers(sub)
+    add_predict_parser(sub)
+    add_export_parser(sub)
     add_config_parser(sub)
+    add_nocs_parser(sub)
+    add_score_parser(sub)
     for p in sub.choices.values():  # `ssconv-jax train ... --debug` works too
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="on an error, print the full traceback instead of one line")

@@ -18,11 +18,14 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
         description="Render procedural objects by ray casting (depth noise, missing pixels, "
                     "occluders, distractors). Default (--layout bop): instance-level frames in "
                     "the BOP layout: camera.json, models/, train/ and test/ scene folders (one "
-                    "per object). --layout nocs: category-level table scenes (bottle, bowl, "
+                    "per object); --models DIR renders your own BOP models instead (DIR holds "
+                    "models_info.json and obj_XXXXXX.ply in mm; symmetries from models_info). "
+                    "--layout nocs: category-level table scenes (bottle, bowl, "
                     "camera, can, laptop, mug; shapes varied per instance, held-out test "
                     "instances), each a video of a smoothly moving camera, in the NOCS real "
                     "layout: real/{train,test}/scene_<N>/, obj_models/, synth_info.json.",
         examples="  ssconv-jax synth data_synth/lm --n-train 50 --n-test 20 --objects 2,4,8\n"
+                 "  ssconv-jax synth data_synth/mine --models my_cad/models --n-train 200\n"
                  "  ssconv-jax synth data/nocs --layout nocs --train-scenes 30 --test-scenes 6 "
                  "--frames 16\n")
     p.add_argument("out_dir", help="dataset root to write")
@@ -32,7 +35,11 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
     bop.add_argument("--n-train", type=int, default=None, help="train frames per object (50)")
     bop.add_argument("--n-test", type=int, default=None, help="test frames per object (20)")
     bop.add_argument("--objects", type=object_ids, default=None, metavar="IDS",
-                     help="comma-separated object ids (default: all 12)")
+                     help="comma-separated object ids (default: all 12, or all of --models)")
+    bop.add_argument("--models", default=None, metavar="DIR",
+                     help="render your own objects: a BOP models/ folder (models_info.json with "
+                          "diameters and optional symmetries_discrete / symmetries_continuous, "
+                          "obj_XXXXXX.ply in mm), copied into the dataset")
     bop.add_argument("--depth-scale", type=float, default=None, help="mm per depth unit (1.0)")
     nocs = p.add_argument_group("nocs layout")
     nocs.add_argument("--train-scenes", type=int, default=None, help="train videos (10)")
@@ -51,7 +58,7 @@ def add_synth_parser(subparsers) -> argparse.ArgumentParser:
 
 
 _LAYOUT_OPTIONS = {
-    "bop": {"n_train": 50, "n_test": 20, "objects": None, "depth_scale": 1.0},
+    "bop": {"n_train": 50, "n_test": 20, "objects": None, "depth_scale": 1.0, "models": None},
     "nocs": {"train_scenes": 10, "test_scenes": 4, "frames": 30},
 }
 
@@ -89,7 +96,8 @@ def run_synth(args) -> int:
             args.out_dir, opts["n_train"], opts["n_test"], objects=opts["objects"],
             seed=args.seed, image_size=(args.width, args.height),
             depth_scale=opts["depth_scale"], config=SynthConfig.clean() if args.clean else None,
-            backend=args.backend, workers=args.workers, progress=not args.quiet)
+            backend=args.backend, workers=args.workers, progress=not args.quiet,
+            models_dir=opts["models"])
         print(json.dumps({k: summary[k] for k in ("root", "objects", "frames")}))
     print(f"{sum(summary['frames'].values())} frames in {summary['seconds']:.1f} s "
           f"({summary['frames_per_second']:.1f} frames/s)")

@@ -1,5 +1,6 @@
-"""``ssconv-jax demo | train | evaluate | predict`` for every task of
-:mod:`ssconv_jax.pipelines.registry` (instance, category, tracking).
+"""``ssconv-jax demo | train | evaluate`` for every task of
+:mod:`ssconv_jax.pipelines.registry` (instance, category, tracking); ``predict`` is
+:mod:`ssconv_jax.cli.predict`.
 
 The commands know no task: ``--task`` names a registry entry (``evaluate`` and ``predict`` read
 the task from the run folder) and every task-specific piece (run-config class, presets, the
@@ -11,19 +12,21 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
-import sys
 
 from ssconv_jax.cli.args import add_command, add_quiet, add_set, add_task, object_ids
 from ssconv_jax.cli.errors import UsageError
 
 __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_preset", "run_demo_cmd",
-           "names_table", "run_evaluate_cmd", "run_predict_cmd", "run_spec", "run_train_cmd",
+           "names_table", "run_evaluate_cmd", "run_spec", "run_train_cmd",
            "task_spec"]
 
 #: evaluate flags that only some tasks take: flag -> keyword of the task's ``evaluate``.
 EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which",
-                    "--lost": "lost", "--protocol": "protocol"}
+                    "--lost": "lost", "--protocol": "protocol", "--layout": "layout",
+                    "--mask": "test_mask", "--detections": "detections",
+                    "--allow-pickle": "allow_pickle"}
+#: train flags of the instance task's dataset: flag -> run-config field
+TRAIN_DATASET_OPTIONS = {"--layout": "layout", "--mask": "test_mask"}
 
 
 def task_spec(name: str):
@@ -85,6 +88,13 @@ def run_train_cmd(args: argparse.Namespace) -> int:
         given["dataset"] = args.dataset
     if args.objects:
         given["objects"] = list(args.objects)
+    for flag, key in TRAIN_DATASET_OPTIONS.items():
+        value = getattr(args, flag[2:])
+        if value is None:
+            continue
+        if key not in cfg.to_dict():
+            raise UsageError(f"{flag} does not apply to --task {spec.name} (instance level only)")
+        given[key] = value
     if given:
         cfg = _with_fields(cfg, **given)
     cfg = apply_overrides(cfg, args.set)
@@ -131,37 +141,9 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_predict_cmd(args: argparse.Namespace) -> int:
-    from ssconv_jax.data.io.inputs import cloud_from_rgbd, load_cloud, write_pose_json
-
-    if not args.cloud and not (args.depth and args.mask and args.camera):
-        raise UsageError("give --cloud, or --depth, --mask and --camera (and optionally --rgb)")
-    spec = run_spec(args.checkpoint)
-    if spec.predict is None:
-        raise UsageError(f"--checkpoint {args.checkpoint}: a {spec.name!r} run has no predict")
-    if args.cloud:
-        points, rgb = load_cloud(args.cloud, units=args.units)
-    else:
-        points, rgb = cloud_from_rgbd(args.rgb, args.depth, args.mask, args.camera,
-                                      mask_value=args.mask_value)
-    out = spec.predict(args.checkpoint, points, rgb, args.obj_id, args.n_iter, args.which)
-    extra = {"obj_id": out["obj_id"], "n_points_in": out["n_points_in"], "time_s": out["time_s"],
-             "stage1": {"R": out["R1"].tolist(), "t_m": out["t1"].tolist()},
-             "checkpoint": str(args.checkpoint)}
-    if "n_dropped" in out:  # sampled points outside the network's grid (they did not vote)
-        extra["n_points_dropped"] = out["n_dropped"]
-    if args.out:
-        write_pose_json(args.out, out["R"], out["t"], extra)
-        print(f"pose written to {args.out}")
-    else:
-        json.dump({"R": out["R"].tolist(), "t_m": out["t"].tolist(), **extra}, sys.stdout, indent=2)
-        print()
-    return 0
-
-
 # ----------------------------------------------------------------------------- parsers
 def add_task_parsers(sub) -> None:
-    """Register demo, train, evaluate and predict on an argparse subparsers object."""
+    """Register demo, train and evaluate on an argparse subparsers object."""
     p = add_command(
         sub, "demo", func=run_demo_cmd,
         help="synthetic data -> train -> evaluate, for any task",
@@ -189,15 +171,25 @@ def add_task_parsers(sub) -> None:
                     "is resumed from its latest checkpoint; Ctrl-C saves a checkpoint first.",
         examples="  ssconv-jax train --dataset path/to/lm --objects 1,5,9 --out runs/lm "
                  "--set train.steps=20000\n"
+                 "  ssconv-jax train --dataset Linemod_preprocessed --mask segnet --out runs/df\n"
                  "  ssconv-jax config --task category > cat.yaml   # edit, then:\n"
                  "  ssconv-jax train --task category --config cat.yaml --dataset data/nocs "
                  "--out runs/cat\n")
     add_task(p)
     p.add_argument("--config", help="YAML/JSON run config of the task (`ssconv-jax config` "
                                     "prints the defaults)")
-    p.add_argument("--dataset", help="BOP / NOCS dataset root (overrides the config)")
+    p.add_argument("--dataset", help="BOP / NOCS dataset root, or DenseFusion's "
+                                     "Linemod_preprocessed (overrides the config)")
     p.add_argument("--objects", type=object_ids, metavar="IDS",
                    help="comma-separated object ids (category, tracking: NOCS class ids)")
+    p.add_argument("--layout", choices=("auto", "bop", "densefusion"), default=None,
+                   help="instance: the dataset's layout (default auto: BOP when "
+                        "models/models_info.json exists, DenseFusion's Linemod_preprocessed when "
+                        "models/models_info.yml and data/ do)")
+    p.add_argument("--mask", choices=("gt", "segnet"), default=None,
+                   help="instance, DenseFusion layout: the test masks that evaluate uses by "
+                        "default, gt (data/XX/mask) or segnet (segnet_results/, the paper's "
+                        "protocol); training always uses the gt masks (default gt)")
     p.add_argument("--out", required=True, help="run folder (resumed if it holds a run)")
     add_set(p)
     p.add_argument("--no-resume", action="store_true",
@@ -211,10 +203,18 @@ def add_task_parsers(sub) -> None:
                     "dataset / split, print the task's tables and write them under the run folder\n"
                     "(or --out; earlier results are kept unless --overwrite).",
         examples="  ssconv-jax evaluate --checkpoint runs/lm --dataset path/to/lm --split test\n"
+                 "  ssconv-jax evaluate --checkpoint runs/df --mask segnet   # DenseFusion LineMOD\n"
                  "  ssconv-jax evaluate --checkpoint runs/lm --lost fail   # BOP: lost = wrong\n"
                  "  ssconv-jax evaluate --checkpoint runs/cat --split real/test --iou legacy\n")
     p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
-    p.add_argument("--dataset", help="BOP / NOCS root (default: the run's dataset)")
+    p.add_argument("--dataset", help="BOP / NOCS root or DenseFusion's Linemod_preprocessed "
+                                     "(default: the run's dataset)")
+    p.add_argument("--layout", choices=("auto", "bop", "densefusion"), default=None,
+                   help="instance: the dataset's layout (default: the run's for its own dataset, "
+                        "else auto-detected)")
+    p.add_argument("--mask", choices=("gt", "segnet"), default=None,
+                   help="instance, DenseFusion layout: test masks, gt or segnet (DenseFusion's "
+                        "predicted masks, the paper's protocol; default: the run's --mask)")
     p.add_argument("--split", help="split folder, or NOCS subset such as real/test (default: the "
                                    "run's test split)")
     p.add_argument("--objects", type=object_ids, metavar="IDS",
@@ -237,33 +237,15 @@ def add_task_parsers(sub) -> None:
     p.add_argument("--protocol", choices=("both", "exact", "6pack"), default=None,
                    help="tracking: metric rules, ours (exact), 6-PACK's benchmark.py (6pack) or "
                         "both side by side (default both)")
+    p.add_argument("--detections", default=None, metavar="DIR",
+                   help="category: folder of Mask R-CNN result pickles (results_*.pkl, e.g. "
+                        "segmentation_results/REAL275): score with their masks, classes and "
+                        "scores, as the published tables (needs --allow-pickle)")
+    p.add_argument("--allow-pickle", action="store_true", default=None,
+                   help="category: read the --detections pickles (they can run code: only "
+                        "files you trust)")
     p.add_argument("--out", help="folder for the result files (default: under the run folder)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the results of an earlier evaluation of the same dataset and "
                         "split (default: refuse)")
     add_quiet(p)
-
-    p = add_command(
-        sub, "predict", func=run_predict_cmd,
-        help="pose of one segmented cloud or RGB-D frame + mask",
-        description="Predict the pose of one object from a segmented point cloud, or from a depth\n"
-                    "image, an instance mask and the camera intrinsics; writes or prints a pose\n"
-                    "JSON (R, t in metres, and the first stage's pose).",
-        examples="  ssconv-jax predict --checkpoint runs/lm --cloud obj.ply --obj-id 5\n"
-                 "  ssconv-jax predict --checkpoint runs/lm --depth d.png --mask m.png --rgb c.png "
-                 "--camera camera.json --obj-id 5 --out pose.json\n")
-    p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
-    p.add_argument("--cloud", help=".npy/.npz/.ply/.xyz/.txt cloud (camera frame)")
-    p.add_argument("--units", choices=("m", "mm"), default="m", help="units of --cloud (default m)")
-    p.add_argument("--rgb", help="colour image (optional with --depth)")
-    p.add_argument("--depth", help="depth image (PNG, units of camera.json's depth_scale)")
-    p.add_argument("--mask", help="instance mask image (non-zero, or --mask-value, is the object)")
-    p.add_argument("--mask-value", type=int, default=None, help="instance id in --mask")
-    p.add_argument("--camera", help="camera.json (fx, fy, cx, cy, depth_scale)")
-    p.add_argument("--obj-id", type=int, default=None,
-                   help="object id (may be left out when the run has one object)")
-    p.add_argument("--n-iter", type=int, default=None,
-                   help="refinement passes (default: the run's config)")
-    p.add_argument("--which", choices=("best", "latest"), default="best",
-                   help="checkpoint to use (default best)")
-    p.add_argument("--out", help="pose JSON to write (default: print)")

@@ -12,6 +12,10 @@ before the constructor (and its own ``__post_init__`` range checks) runs:
   a meaningful setting).
 
 ``ConfigMixin`` gives a dataclass ``to_dict`` / ``from_dict`` / ``load`` (YAML or JSON, safe-loaded).
+
+``rename_keys(data, renames)`` moves keys that an older version wrote under another name (a
+table of dotted paths, e.g. ``model.backbone -> model.encoder.backbone``) before validation, so
+that files written before a rename still load.
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-__all__ = ["ConfigError", "ConfigMixin", "config_from_dict", "config_to_dict", "load_mapping"]
+__all__ = ["KEY_CONVERSIONS", "ConfigError", "ConfigMixin", "config_from_dict", "config_to_dict",
+           "load_mapping", "rename_keys"]
 
 
 class ConfigError(ValueError):
@@ -228,6 +233,76 @@ def config_to_dict(config) -> dict[str, Any]:
             return v.item()
         return v
     return plain(config)
+
+
+_MISSING = object()
+
+#: value conversions of :func:`rename_keys` entries, by name (names keep the tables plain data)
+KEY_CONVERSIONS = {"flag_to_section": lambda flag: {} if flag else None}
+
+
+def _lookup(data, parts):
+    node = data
+    for p in parts:
+        if not isinstance(node, Mapping) or p not in node:
+            return _MISSING
+        node = node[p]
+    return node
+
+
+def rename_keys(data: Mapping[str, Any], renames, where: str = "config") -> tuple[dict, list[str]]:
+    """``data`` (a nested dict) with old keys moved to their new names, and the moves made.
+
+    ``renames``: ``(old dotted path, new dotted path)`` pairs, or triples whose third entry names
+    a conversion of :data:`KEY_CONVERSIONS` (``"flag_to_section"``: a flag that became an
+    optional section, ``two_stage: false`` -> ``steering: null``, true -> ``{}``, the section's
+    defaults), applied in order. An entry applies when the old path is present and
+    the new one is not; the value moves (converted), creating the new path's sections (an old
+    flat value may become a key of a section of the same name: ``model.head: "mlp"`` ->
+    ``model.head.kind``). A section on the new path that is null (an
+    optional part switched off, e.g. ``model.steering: null``) takes no keys: the old value is
+    dropped, and the move is listed as ``"old -> (dropped: new's section is null)"``. Both
+    paths present with different values is a ConfigError naming ``where`` and both keys.
+
+    Returns (a copy of ``data``'s dicts with the moves made (``data`` is not changed),
+    ["old -> new", ...]).
+    """
+    out = _copy_dicts(data)
+    done = []
+    for entry in renames:
+        old, new = entry[0], entry[1]
+        convert = KEY_CONVERSIONS[entry[2]] if len(entry) > 2 else None
+        o, n = old.split("."), new.split(".")
+        value = _lookup(out, o)
+        if value is _MISSING:
+            continue
+        present = _lookup(out, n)
+        if present is not _MISSING:
+            if n[:len(o)] != o and present != value:
+                raise ConfigError(f"{where}: both {old!r} (an older name) and {new!r} are given")
+            continue
+        parent = _lookup(out, o[:-1]) if len(o) > 1 else out
+        del parent[o[-1]]
+        node, dropped = out, False
+        for p in n[:-1]:
+            if p in node and node[p] is None:
+                dropped = True
+                break
+            if not isinstance(node.get(p, {}), dict):
+                raise ConfigError(f"{where}: cannot move {old!r} to {new!r}: {p!r} is not a section")
+            node = node.setdefault(p, {})
+        if dropped:
+            done.append(f"{old} -> (dropped: {new.rsplit('.', 1)[0]} is null)")
+        else:
+            node[n[-1]] = value if convert is None else convert(value)
+            done.append(f"{old} -> {new}")
+    return out, done
+
+
+def _copy_dicts(data):
+    if isinstance(data, Mapping):
+        return {k: _copy_dicts(v) for k, v in data.items()}
+    return data
 
 
 def load_mapping(path) -> dict[str, Any]:

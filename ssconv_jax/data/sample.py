@@ -199,18 +199,35 @@ def read_yaml(path: str):
         raise DatasetFormatError(path, f"invalid YAML: {exc}") from exc
 
 
-def read_ply_vertices_mm(path: str) -> np.ndarray:
-    """Vertices of a PLY mesh stored in millimetres, returned as (V, 3) float32 metres."""
-
+def load_ply_mesh(path, need_faces: bool = False):
+    """(trimesh mesh, vertices (V, 3) float64 in the file's units, faces (F, 3) int64) of a PLY
+    file; a :class:`DatasetFormatError` naming ``path`` when it is missing or unreadable, has no
+    vertices, non-finite ones, faces indexing past them, or (``need_faces``: the surface is
+    drawn or rendered) no triangles."""
+    path = os.fspath(path)
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "model file not found")
     try:
         mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types on malformed PLY
         raise DatasetFormatError(path, f"cannot read PLY model: {exc}") from exc
-    v = np.asarray(mesh.vertices, dtype=np.float64)
+    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
         raise DatasetFormatError(path, f"model has no vertices (shape {v.shape})")
+    if not np.all(np.isfinite(v)):
+        raise DatasetFormatError(path, "model vertices contain NaN or inf")
+    if need_faces and (f.ndim != 2 or f.shape[1] != 3 or len(f) == 0):
+        raise DatasetFormatError(path, "model has no triangles: a point cloud cannot be drawn "
+                                       "or rendered")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise DatasetFormatError(path, f"a face indexes vertex {int(f.max())} of {len(v)}")
+    return mesh, v, f
+
+
+def read_ply_vertices_mm(path: str) -> np.ndarray:
+    """Vertices of a PLY mesh stored in millimetres, returned as (V, 3) float32 metres."""
+    _, v, _ = load_ply_mesh(path)
     return (v / 1000.0).astype(np.float32)
 
 

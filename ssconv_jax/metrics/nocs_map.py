@@ -33,8 +33,8 @@ from ssconv_jax.metrics.iou3d import IOU_METHODS, check_srt, class_iou
 from ssconv_jax.metrics.pose import rotation_error_deg, translation_error
 
 __all__ = ["CM_GRID", "DEG_GRID", "IOU_GRID", "IOU_KEYS", "NocsEval", "POSE_KEYS", "POSE_MATCH_IOU",
-           "RESULT_KEYS", "class_mean", "compute_ap", "evaluate_nocs", "match_by_score",
-           "pose_errors", "rotation_of", "score_order"]
+           "RESULT_KEYS", "class_mean", "compare_table", "compute_ap", "evaluate_nocs",
+           "image_arrays", "match_by_score", "pose_errors", "rotation_of", "score_order"]
 
 IOU_KEYS = {"IoU25": 0.25, "IoU50": 0.5, "IoU75": 0.75}
 POSE_KEYS = {"5deg2cm": (5.0, 2.0), "5deg5cm": (5.0, 5.0), "10deg2cm": (10.0, 2.0),
@@ -143,10 +143,14 @@ RESULT_KEYS = ("gt_class_ids", "gt_RTs", "gt_scales", "gt_handle_visibility", "p
                "pred_RTs", "pred_scales", "pred_scores")
 
 
-def _image_arrays(res: Mapping, k: int) -> dict:
+def image_arrays(res: Mapping, where: str = "result") -> dict:
+    """One per-image result dict (:data:`RESULT_KEYS`) as checked float64 / int64 / bool arrays
+    (gt_handle_visibility optional: all True); ValueError ``<where>: ...`` on missing keys or
+    inconsistent lengths."""
+    k = where
     missing = [key for key in RESULT_KEYS if key not in res and key != "gt_handle_visibility"]
     if missing:
-        raise ValueError(f"results[{k}]: missing keys {missing}")
+        raise ValueError(f"{k}: missing keys {missing}")
     out = {}
     for side in ("gt", "pred"):
         ids = np.asarray(res[f"{side}_class_ids"]).reshape(-1).astype(np.int64)
@@ -154,7 +158,7 @@ def _image_arrays(res: Mapping, k: int) -> dict:
         RTs = np.asarray(res[f"{side}_RTs"], np.float64).reshape(-1, 4, 4) if n else np.zeros((0, 4, 4))
         scales = np.asarray(res[f"{side}_scales"], np.float64).reshape(-1, 3) if n else np.zeros((0, 3))
         if len(RTs) != n or len(scales) != n:
-            raise ValueError(f"results[{k}]: {side}_RTs / {side}_scales have {len(RTs)} / "
+            raise ValueError(f"{k}: {side}_RTs / {side}_scales have {len(RTs)} / "
                              f"{len(scales)} entries for {n} {side}_class_ids")
         out[f"{side}_class_ids"], out[f"{side}_RTs"], out[f"{side}_scales"] = ids, RTs, scales
     n_gt, n_pred = len(out["gt_class_ids"]), len(out["pred_class_ids"])
@@ -162,9 +166,9 @@ def _image_arrays(res: Mapping, k: int) -> dict:
     hv = np.ones(n_gt, bool) if hv is None else np.asarray(hv).reshape(-1).astype(bool)
     scores = np.asarray(res["pred_scores"], np.float64).reshape(-1)
     if len(hv) != n_gt:
-        raise ValueError(f"results[{k}]: gt_handle_visibility has {len(hv)} entries for {n_gt} gts")
+        raise ValueError(f"{k}: gt_handle_visibility has {len(hv)} entries for {n_gt} gts")
     if len(scores) != n_pred:
-        raise ValueError(f"results[{k}]: pred_scores has {len(scores)} entries for {n_pred} preds")
+        raise ValueError(f"{k}: pred_scores has {len(scores)} entries for {n_pred} preds")
     out["gt_handle_visibility"], out["pred_scores"] = hv, scores
     return out
 
@@ -254,6 +258,19 @@ class NocsEval:
         return Path(png_path)
 
 
+def compare_table(evals: Mapping[str, NocsEval]) -> str:
+    """Markdown: the mAP (%) of several evaluations of the same predictions side by side
+    (``evals``: column name -> NocsEval, e.g. {"exact IoU": ..., "legacy IoU": ...}); one row
+    per metric of IOU_KEYS and POSE_KEYS."""
+    names = list(evals)
+    lines = [f"| mAP (%) | {' | '.join(names)} |", "|---|" + "---:|" * len(names)]
+    for key in list(IOU_KEYS) + list(POSE_KEYS):
+        vals = [evals[n].mAP[key] for n in names]
+        lines.append(f"| {key} | " + " | ".join("-" if not np.isfinite(v) else f"{100 * v:.1f}"
+                                               for v in vals) + " |")
+    return "\n".join(lines)
+
+
 def class_mean(values) -> float:
     """Mean of the finite entries of ``values`` (a per-class metric; NaN marks a class where it
     is undefined, e.g. the AP of a class without ground truth); NaN when none is finite."""
@@ -298,7 +315,7 @@ def evaluate_nocs(results: Sequence[Mapping], iou_method: str = "exact",
     pose_errs = [[] for _ in range(C)]  # every prediction; inf when unmatched at IoU 0.1
     n_gt, n_pred = np.zeros(C, np.int64), np.zeros(C, np.int64)
     for k, res in enumerate(results):
-        r = _image_arrays(res, k)
+        r = image_arrays(res, f"results[{k}]")
         for c, cid in enumerate(class_ids):
             g = np.flatnonzero(r["gt_class_ids"] == cid)
             p = np.flatnonzero(r["pred_class_ids"] == cid)

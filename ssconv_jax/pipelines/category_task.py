@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import time
 from dataclasses import dataclass
 
@@ -36,8 +37,9 @@ from ssconv_jax.pipelines.scaffold import (
 )
 from ssconv_jax.training.state import TrainTask
 
-__all__ = ["MODEL_KEYS", "CategoryBatches", "CategorySample", "canonical_symmetric_rotation",
-           "category_task", "class_mean_sizes", "compose_srt", "decompose_srt",
+__all__ = ["LENGTH_UNITS", "MODEL_KEYS", "NOCS_LOSSES", "ORIGINAL_LOSS", "ROTATION_LOSSES",
+           "CategoryBatches", "CategorySample", "canonical_symmetric_rotation",
+           "category_task", "class_mean_sizes", "compose_srt", "decompose_srt", "detection_samples",
            "load_category_samples", "make_category_example", "make_category_predictor",
            "predict_frames"]
 
@@ -53,6 +55,8 @@ class CategorySample:
     metres: camera point = |size| R nocs + t; size (3,) metres (the box extents); obj_id: the
     NOCS class id (categories are the objects of this task);
     symmetric: the label was canonicalised about y (bottle, bowl, can; mug without handle).
+    score: the detection's confidence (1 for a ground-truth mask); subset: the NOCS subset it
+    was read from; inst_id: negative for a detection (-1 - its index in the detection file).
     """
 
     points: np.ndarray
@@ -66,6 +70,8 @@ class CategorySample:
     handle_visible: bool
     prefix: str
     inst_id: int
+    score: float = 1.0
+    subset: str = ""
 
 
 def decompose_srt(RT) -> tuple[np.ndarray, np.ndarray, float]:
@@ -106,20 +112,22 @@ def load_category_samples(root, subset: str, classes=None, max_points: int = 204
     """Every annotated instance (class > 0) of a NOCS subset with our ``_gt.json``.
 
     Keeps at most ``max_points`` pixels per instance (drawn once, seeded) and skips instances
-    with fewer than ``min_pixels`` valid pixels (counted in the returned info). Returns
-    (samples, info) with info = {"frames", "instances", "skipped_small"}.
+    with fewer than ``min_pixels`` valid pixels (counted in the returned info). Frames without a
+    ``_gt.json`` are skipped and counted (``convert-nocs`` writes none where no instance could
+    be labelled); a subset with none at all is an error. Returns (samples, info) with info =
+    {"frames", "instances", "skipped_small", "frames_without_gt"}.
     """
 
 
     ds = NocsDataset(root, subset)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
     want = None if classes is None else {int(c) for c in classes}
-    out, small = [], 0
+    out, small, no_gt = [], 0, 0
     for i in tqdm(range(len(ds)), desc=f"reading {subset}", disable=not progress, leave=False):
+        if not os.path.isfile(ds.index[i] + "_gt.json"):
+            no_gt += 1
+            continue
         frame = ds[i]
-        if frame.gt is None:
-            raise ValueError(f"dataset: {frame.prefix} has no _gt.json; category training needs "
-                             "poses (published data: use load_published_gts for evaluation)")
         if frame.coord is None:
             raise ValueError(f"dataset: {frame.prefix} has no _coord.png (NOCS labels)")
         gt = frame.gt
@@ -143,8 +151,13 @@ def load_category_samples(root, subset: str, classes=None, max_points: int = 204
             out.append(CategorySample(
                 obs["points"], obs["colors"], nocs.astype(np.float32), cid, R.astype(np.float32),
                 t.astype(np.float32), (s * gt.scales[k]).astype(np.float32), sym, hv,
-                frame.prefix, int(inst_id)))
-    return out, {"frames": len(ds), "instances": len(out), "skipped_small": small}
+                frame.prefix, int(inst_id), subset=subset))
+    if no_gt == len(ds):
+        raise ValueError(f"dataset: no frame of {ds.dir} has a _gt.json; category training and "
+                         "evaluation need poses (published NOCS data: run `ssconv-jax "
+                         "convert-nocs` first)")
+    return out, {"frames": len(ds), "instances": len(out), "skipped_small": small,
+                 "frames_without_gt": no_gt}
 
 
 def make_category_example(sample: CategorySample, rng, n_points: int) -> dict:
@@ -159,24 +172,58 @@ def make_category_example(sample: CategorySample, rng, n_points: int) -> dict:
 class CategoryBatches(StepBatches):
     """:class:`~ssconv_jax.pipelines.scaffold.StepBatches` of :func:`make_category_example`.
     Keys: points, rgb, nocs (B, N, 3), obj_id, obj_index, R, t, size, symmetric, valid,
-    valid_points."""
+    valid_points.
 
-    def __init__(self, samples, object_ids, batch_size: int, n_points: int, seed: int = 0):
+    ``weights`` ({subset: weight}, the samples' ``subset``): a mix of subsets. Each example of
+    step s draws its subset with probability weight / sum(weights), then one of that subset's
+    samples uniformly (with replacement across steps, as the original draws its images), with
+    SeedSequence([seed, 29, s]): still a pure function of the step.
+    """
+
+    def __init__(self, samples, object_ids, batch_size: int, n_points: int, seed: int = 0,
+                 weights=None):
         super().__init__(samples, object_ids, batch_size,
                          functools.partial(make_category_example, n_points=n_points), seed)
+        self.groups = None
+        if weights:
+            names = list(weights)
+            groups = [np.flatnonzero([x.subset == n for x in samples]) for n in names]
+            empty = [n for n, g in zip(names, groups, strict=True) if len(g) == 0]
+            if empty:
+                raise ValueError(f"train_subsets: no training sample of {empty}")
+            w = np.asarray([float(weights[n]) for n in names])
+            self.groups, self.probs = groups, w / w.sum()
+
+    def __call__(self, step: int) -> dict:
+        if self.groups is None:
+            return super().__call__(step)
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, 29, int(step)]))
+        which = rng.choice(len(self.groups), size=self.batch_size, p=self.probs)
+        ids = [self.groups[k][rng.integers(len(self.groups[k]))] for k in which]
+        return collate_examples([self.example(self.samples[int(i)], rng) for i in ids],
+                                self.object_ids)
 
 
-def _pose_size_loss(R, t, s, b, unit: float):
-    """Per-sample rotation (sum of per-column L2 distances) + translation + size L2 (in units
-    of ``unit`` metres)."""
-    rot = jnp.sum(jnp.linalg.norm(R - b["R"], axis=-2), -1)
+#: loss options: ours (the defaults) and the original SS-Conv's (``REAL275/model.py`` ``Loss``)
+ROTATION_LOSSES = ("sum", "mean")  # over the 3 columns of the per-column L2 distance
+LENGTH_UNITS = ("grid", "metre")  # translation / size L2 divided by the grid half-width, or not
+NOCS_LOSSES = ("l1", "l2")  # per point: sum of |differences|, or the Euclidean distance
+ORIGINAL_LOSS = {"rotation": "mean", "lengths": "metre", "nocs": "l2"}
+
+
+def _pose_size_loss(R, t, s, b, unit: float, rotation: str = "sum"):
+    """Per-sample rotation (per-column L2 distances, summed or averaged over the columns) +
+    translation + size L2 (in units of ``unit`` metres)."""
+    cols = jnp.linalg.norm(R - b["R"], axis=-2)
+    rot = jnp.sum(cols, -1) if rotation == "sum" else jnp.mean(cols, -1)
     tr = jnp.linalg.norm(t - b["t"], axis=-1) / unit
     sz = jnp.linalg.norm(s - b["size"], axis=-1) / unit
     return rot, tr, sz
 
 
-def _nocs_loss(nocs, b):
-    per_point = jnp.sum(jnp.abs(nocs - b["nocs"]), -1)
+def _nocs_loss(nocs, b, kind: str = "l1"):
+    diff = nocs - b["nocs"]
+    per_point = jnp.sum(jnp.abs(diff), -1) if kind == "l1" else jnp.linalg.norm(diff, axis=-1)
     w = b["valid_points"].astype(per_point.dtype)
     return jnp.sum(per_point * w, 1) / jnp.maximum(jnp.sum(w, 1), 1.0)
 
@@ -194,11 +241,19 @@ def category_vote_loss(votes, voters, b, scale: float, mode: str = "unit"):
 
 def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0.02,
                   vote_weight: float = 1.0, nocs_weight: float = 1.0, evaluate=None,
-                  best_metric: str | None = None, relative: bool = False) -> TrainTask:
+                  best_metric: str | None = None, relative: bool = False,
+                  rotation_loss: str = "sum", length_unit: str = "grid",
+                  nocs_loss: str = "l1") -> TrainTask:
     """Training task: for stage 1 and the final pose, rotation + translation + size + NOCS
-    losses (weights 1, translation and size in units of the grid's half width), plus
-    ``vote_weight`` x :func:`category_vote_loss`. Augmentation: the observed cloud is jittered
-    (+-rot_deg per Euler angle, +-trans_m), labels follow (NOCS and size do not change).
+    losses (weights 1), plus ``vote_weight`` x :func:`category_vote_loss`. Augmentation: the
+    observed cloud is jittered (+-rot_deg per Euler angle, +-trans_m), labels follow (NOCS and
+    size do not change).
+
+    Loss options (defaults: ours; the original's: :data:`ORIGINAL_LOSS`, no votes, no
+    augmentation): ``rotation_loss`` "sum" or "mean" over the columns of the per-column L2
+    distance (the original's mean is a third of the sum); ``length_unit`` "grid" (translation
+    and size errors in units of the grid's half width) or "metre"; ``nocs_loss`` "l1" or "l2"
+    (the per-point Euclidean distance, the original's).
 
     Metrics: loss terms, ``rot_deg`` (symmetric: y-axis angle), ``trans_mm``, ``size_mm``,
     ``nocs_cm`` (mean NOCS error x the object's diagonal), ``overflow``, ``dropped``. With
@@ -207,6 +262,12 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
     """
     cfg = net.config
     two = cfg.two_stage
+    for name, v, allowed in (("rotation_loss", rotation_loss, ROTATION_LOSSES),
+                             ("length_unit", length_unit, LENGTH_UNITS),
+                             ("nocs_loss", nocs_loss, NOCS_LOSSES)):
+        if v not in allowed:
+            raise ValueError(f"{name}: expected one of {allowed}, got {v!r}")
+    unit_m = cfg.encoder.scale if length_unit == "grid" else 1.0
 
     def init(rng, batch):
         kp, kd = jax.random.split(rng)
@@ -224,12 +285,12 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
             stages.append(("2", out["R"], out["t"], out["s"], out["nocs"]))
         total, metrics = 0.0, {}
         for tag, R, t, s, nocs in stages:
-            rot, tr, sz = _pose_size_loss(R, t, s, b, cfg.encoder.scale)
+            rot, tr, sz = _pose_size_loss(R, t, s, b, unit_m, rotation_loss)
             for name, x in (("rot", rot), ("trans", tr), ("size", sz)):
                 metrics[f"{name}{tag}"] = masked_mean(x, v)
             total = total + masked_mean(rot + tr + sz, v)
             if nocs_weight > 0:
-                ln = masked_mean(_nocs_loss(nocs, b), v)
+                ln = masked_mean(_nocs_loss(nocs, b, nocs_loss), v)
                 total, metrics[f"nocs{tag}"] = total + nocs_weight * ln, ln
         if vote_weight > 0:
             lv = masked_mean(category_vote_loss(out["votes1"], out["voters1"], b, cfg.encoder.scale,
@@ -256,14 +317,27 @@ def make_category_predictor(config: CategoryPoseConfig, variables, n_iter: int |
                              ("R", "t", "s", "R1", "t1", "s1"))
 
 
+def detection_samples(objects) -> list[CategorySample]:
+    """:class:`CategorySample` of detected objects
+    (:func:`~ssconv_jax.data.readers.nocs_detections.detected_objects`) for prediction: their
+    clouds and classes; a detection has no label, so nocs, R, t and size are NaN (prediction
+    reads only the cloud and the class) and ``score`` is the detector's."""
+    out = []
+    for d in objects:
+        nan3 = np.full(3, np.nan, np.float32)
+        out.append(CategorySample(d.points, d.colors, np.full_like(d.points, np.nan), d.class_id,
+                                  np.full((3, 3), np.nan, np.float32), nan3, nan3.copy(), False,
+                                  True, d.prefix, -1 - d.index, score=d.score))
+    return out
+
+
 def predict_frames(predict, samples, object_ids, n_points: int, batch_size: int = 16,
-                   seed: int = 0, progress: bool = True):
+                   seed: int = 0, progress: bool = True, frames=None):
     """Predict every sample (padding the last batch) and group them per image into the NOCS
-    result dicts (gt_* from the labels, pred_* with score 1: the instances are the ground-truth
-    masks, as no detector is part of this pipeline). Returns (results, seconds of prediction)."""
-
-
-
+    result dicts: gt_* from the frame's ``_gt.json``, pred_* with the sample's ``score`` (1
+    for ground-truth masks; the detector's for :func:`detection_samples`). ``frames``: image
+    prefixes to include even without a sample (their ground truth is then missed). Returns
+    (results, seconds of prediction)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 5]))
     preds, seconds = [], 0.0
     for i in tqdm(range(0, len(samples), batch_size), desc="predicting", disable=not progress,
@@ -276,25 +350,25 @@ def predict_frames(predict, samples, object_ids, n_points: int, batch_size: int 
         out = predict(collate_examples(ex, object_ids))
         seconds += time.perf_counter() - t0 if i else 0.0  # the first batch compiles
         preds += [{k: v[j] for k, v in out.items()} for j in range(len(chunk))]
-    by_image: dict[str, list] = {}
+    by_image: dict[str, list] = {p: [] for p in frames or ()}
     for s, p in zip(samples, preds, strict=True):
         by_image.setdefault(s.prefix, []).append((s, p))
     results = []
     for prefix, items in by_image.items():
         gt = read_gt_json(prefix + "_gt.json")
-        n = len(gt.inst_ids)
         pr = [p for _, p in items]
-        sizes = np.stack([p["s"] for p in pr]).astype(np.float64)
+        sizes = np.stack([p["s"] for p in pr]).astype(np.float64) if pr else np.zeros((0, 3))
         diag = np.linalg.norm(sizes, axis=-1)
+        RTs = compose_srt(np.stack([p["R"] for p in pr]), np.stack([p["t"] for p in pr]), diag) \
+            if pr else np.zeros((0, 4, 4))
         results.append({
             "image_path": prefix,
             "gt_class_ids": np.asarray(gt.class_ids, np.int64), "gt_RTs": np.asarray(gt.RTs),
             "gt_scales": np.asarray(gt.scales), "gt_handle_visibility": np.asarray(gt.handle_visible),
             "pred_class_ids": np.asarray([s.obj_id for s, _ in items], np.int64),
-            "pred_RTs": compose_srt(np.stack([p["R"] for p in pr]), np.stack([p["t"] for p in pr]), diag),
-            "pred_scales": sizes / diag[:, None],
-            "pred_scores": np.ones(len(items)),
-            "n_gt": n,
+            "pred_RTs": RTs, "pred_scales": sizes / np.maximum(diag, 1e-12)[:, None],
+            "pred_scores": np.asarray([s.score for s, _ in items], np.float64),
+            "n_gt": len(gt.inst_ids),
         })
     return results, seconds
 

@@ -148,14 +148,15 @@ def _resumed_config(hooks: TaskHooks, out_dir: Path, given):
         raise ValueError(f"out_dir: {out_dir} holds a {meta.get('task')!r} run, not {hooks.name!r}")
     try:
         saved = hooks.config_class.from_dict(meta["run"])
-        if "given" in meta:
-            hooks.config_class.from_dict(meta["given"])
+        # compared in its current form: a field added since the run was started reads as its
+        # default, which the given config then also has unless it sets it
+        saved_given = hooks.config_class.from_dict(meta["given"]) if "given" in meta else None
     except KeyError:
         raise ConfigError(f"{path}: meta has no 'run' config") from None
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    if "given" in meta:
-        diffs = config_differences(meta["given"], given.to_dict())
+    if saved_given is not None:
+        diffs = config_differences(saved_given.to_dict(), given.to_dict())
         if diffs:
             raise ValueError(f"out_dir: {out_dir} holds a run started with other settings "
                              f"(only a larger train.steps may change): {'; '.join(diffs)}")

@@ -24,11 +24,13 @@ from tqdm import tqdm
 
 from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.data.batching import choose_indices, collate, make_example
-from ssconv_jax.data.readers.bop import BopDataset
+from ssconv_jax.data.readers.layout import LAYOUTS, MASK_SOURCES, open_object_dataset, resolve_layout
+from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES
 from ssconv_jax.data.sample import EmptySampleError, check_choice
 from ssconv_jax.metrics.instance_eval import bop_csv_name, evaluate_predictor
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.instance import InstancePoseNet
+from ssconv_jax.pipelines.batch_predict import MAX_DROPPED_FRACTION
 from ssconv_jax.pipelines.driver import Report, TaskHooks, fit, results_folder
 from ssconv_jax.pipelines.driver import demo as run_demo
 from ssconv_jax.pipelines.instance_task import (
@@ -42,11 +44,13 @@ from ssconv_jax.pipelines.instance_task import (
 )
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
 from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, object_index, trained_objects
+from ssconv_jax.pipelines.sensor_noise import SensorNoise
 from ssconv_jax.training.config import TrainConfig
 from ssconv_jax.training.run_files import load_run_config
 
 __all__ = ["BOP_METHOD", "MAX_DROPPED_FRACTION", "InstanceRunConfig", "demo_instance",
-           "describe_instance_eval", "evaluate_instance", "load_instance_model", "load_split",
+           "describe_instance_eval", "evaluate_instance", "layout_object_names",
+           "load_instance_model", "load_split",
            "predict_instance", "train_instance", "trained_equivariance"]
 
 RESULTS_FILE = "results.json"
@@ -59,9 +63,16 @@ class InstanceRunConfig(ConfigMixin):
     """Everything a training run needs (saved in the run folder's ``config.json``).
 
     Attributes:
-        dataset: BOP dataset root. train_split / test_split: split folder names.
-        objects: object ids to train on (None: every annotated object of the train split).
-        mask: "visib" or "full" (which BOP mask segments the cloud).
+        dataset: dataset root (BOP, or DenseFusion's ``Linemod_preprocessed``).
+        layout: "auto" (detected from the root's files), "bop" or "densefusion"
+            (:mod:`ssconv_jax.data.readers.layout`).
+        train_split / test_split: split folder names (DenseFusion: "train" / "test", the frames of
+            ``train.txt`` / ``test.txt``).
+        objects: object ids to train on (None: every annotated object of the train split; for
+            DenseFusion the 13-object protocol's folders present).
+        mask: BOP: "visib" or "full" (which BOP mask segments the cloud).
+        test_mask: DenseFusion: the masks of the test split, "gt" (data/XX/mask) or "segnet"
+            (segnet_results/, the paper's protocol); training always reads the gt masks.
         model: the network (object_ids are filled from ``objects``; capacities left None
             are measured on the training clouds with ``capacity_margin``).
         train: optimiser and loop settings (the schedule is in steps; ``decay_steps`` 0 = constant).
@@ -69,6 +80,9 @@ class InstanceRunConfig(ConfigMixin):
         augment_rot_deg, augment_trans_m: jitter of the observed cloud (paper: 5 deg, 2 cm);
             augment_so3: rotate uniformly instead (for the MLP head, which must learn every
             orientation; the equivariant head does not need it).
+        sensor_noise: training-time depth noise, holes and colour changes of a real sensor
+            (:mod:`ssconv_jax.pipelines.sensor_noise`; ``SensorNoise.off()`` to train on the
+            clouds as read).
         vote_weight: weight of the per-point auxiliary vote loss (0 = the paper's loss only).
         capacity_margin: measured capacities are the largest occupancy times this (>= 1).
         val_fraction: held out of the train split to select the best checkpoint (in [0, 1)).
@@ -76,16 +90,19 @@ class InstanceRunConfig(ConfigMixin):
     """
 
     dataset: str | None = None
+    layout: str = "auto"
     train_split: str = "train"
     test_split: str = "test"
     objects: tuple[int, ...] | None = None
     mask: str = "visib"
+    test_mask: str = "gt"
     model: InstancePoseConfig = field(default_factory=InstancePoseConfig)
     train: TrainConfig = field(default_factory=lambda: TrainConfig(out_dir=None))
     n_model_points: int = 256
     augment_rot_deg: float = 5.0
     augment_trans_m: float = 0.02
     augment_so3: bool = False
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
     vote_weight: float = 1.0
     capacity_margin: float = 1.25
     val_fraction: float = 0.1
@@ -95,12 +112,22 @@ class InstanceRunConfig(ConfigMixin):
         check_run_fields(self)
         if self.mask not in ("visib", "full"):
             raise ValueError(f"InstanceRunConfig.mask: expected 'visib' or 'full', got {self.mask!r}")
+        if self.layout not in ("auto", *LAYOUTS):
+            raise ValueError(f"InstanceRunConfig.layout: expected 'auto', 'bop' or 'densefusion', "
+                             f"got {self.layout!r}")
+        if self.test_mask not in MASK_SOURCES:
+            raise ValueError(f"InstanceRunConfig.test_mask: expected 'gt' or 'segnet', got "
+                             f"{self.test_mask!r}")
 
 
 # ----------------------------------------------------------------------------- data
-def load_split(root, split: str, objects=None, mask: str = "visib", progress: bool = True):
-    """All samples (ObjectSample) of one BOP split (objects filtered), read into memory."""
-    ds = BopDataset(root, split, obj_ids=objects, mask=mask)
+def load_split(root, split: str, objects=None, mask: str = "visib", progress: bool = True,
+               layout: str = "auto", mask_source: str = "gt"):
+    """All samples (ObjectSample) of one split (objects filtered), read into memory; the
+    dataset's ``layout`` and masks as in :func:`~ssconv_jax.data.readers.layout.open_object_dataset`
+    (``mask``: BOP's, ``mask_source``: DenseFusion's). Samples whose mask selects no valid
+    depth are left out (and counted in a printed line)."""
+    ds, _ = open_object_dataset(root, split, layout, objects, mask=mask, mask_source=mask_source)
     out, empty = [], 0
     for i in tqdm(range(len(ds)), desc=f"reading {split}", disable=not progress, leave=False):
         try:
@@ -118,7 +145,13 @@ def load_split(root, split: str, objects=None, mask: str = "visib", progress: bo
 def _load_samples(config: InstanceRunConfig, progress: bool):
     if config.dataset is None:
         raise ValueError("dataset: no dataset root given (and no samples passed)")
-    return load_split(config.dataset, config.train_split, config.objects, config.mask, progress)
+    layout = resolve_layout(config.dataset, config.layout)
+    if layout == "bop" and config.test_mask != "gt":  # refused before anything is built
+        raise ValueError(f"test_mask (--mask): {config.test_mask!r} applies to DenseFusion's "
+                         f"Linemod_preprocessed layout; {config.dataset} is a BOP dataset")
+    # training reads the annotated masks whatever test_mask says (DenseFusion's protocol)
+    return load_split(config.dataset, config.train_split, config.objects, config.mask, progress,
+                      layout=layout)
 
 
 def _build_model(config: InstanceRunConfig, model: InstancePoseConfig, samples):
@@ -146,7 +179,7 @@ def _task(config: InstanceRunConfig, val_samples):
                     "val_trans_mm": float(1000 * np.median(res.column("t_err_m")))}
 
     return instance_task(net, config.augment_rot_deg, config.augment_trans_m, config.augment_so3,
-                         config.vote_weight, evaluate=evaluate,
+                         config.vote_weight, evaluate=evaluate, noise=config.sensor_noise,
                          best_metric="val_accuracy" if val_samples else None)
 
 
@@ -176,8 +209,9 @@ def load_instance_model(run_dir, which: str = "best"):
 def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, objects=None,
                       out_dir=None, progress: bool = True, which: str = "best",
                       n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
-                      overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD):
-    """Score a trained run on a BOP split (default: the run's dataset and test split).
+                      overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD,
+                      layout: str | None = None, test_mask: str | None = None):
+    """Score a trained run on a split (default: the run's dataset and test split).
 
     Writes ``results.json`` (summary + per-sample rows) and the BOP results CSV
     ``<method>_<dataset>-<split>.csv`` (:func:`~ssconv_jax.metrics.instance_eval.bop_csv_name`;
@@ -191,8 +225,17 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     counted in ``n_lost``; "exclude" (default, the DenseFusion / SS-Conv protocol) leaves them
     out of the accuracy, "fail" (BOP) counts them as wrong. They are never in the CSV (a
     missing line is what BOP counts as wrong). Returns the EvalResult.
+
+    ``layout``: the dataset's layout (default: the run's for its own dataset, else "auto":
+    detected). ``test_mask``: DenseFusion only, "gt" or "segnet" (default: the run's
+    ``test_mask``); segnet results go to a folder of their own (``<dataset>-<split>-segnet``).
+    A DenseFusion dataset's objects get the LineMOD names.
     """
     check_choice("lost", lost, ("exclude", "fail"))
+    if layout is not None:
+        check_choice("layout", layout, ("auto", *LAYOUTS))
+    if test_mask is not None:
+        check_choice("test_mask", test_mask, MASK_SOURCES)
     net, variables, config = load_instance_model(run_dir, which)
     known = set(config.model.object_ids)
     dataset = dataset or config.dataset
@@ -201,24 +244,44 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     if samples is None and dataset is None:
         raise ValueError("dataset: the run has no dataset; give one")
     csv_name = bop_csv_name(method, dataset if dataset is not None else "samples", split)
-    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, csv_name),
+    found = None  # the dataset's layout, when it is read from disk
+    if samples is None:
+        if layout is None:  # the run's own dataset keeps the run's layout; another is detected
+            layout = config.layout if dataset == config.dataset else "auto"
+        found = resolve_layout(dataset, layout)
+        if found == "bop" and test_mask not in (None, "gt"):
+            raise ValueError(f"test_mask (--mask): {test_mask!r} applies to DenseFusion's "
+                             f"Linemod_preprocessed layout; {dataset} is a BOP dataset")
+    mask_source = (test_mask or config.test_mask) if found == "densefusion" else "gt"
+    label = split if mask_source == "gt" else f"{split}-{mask_source}"
+    out_dir = results_folder(run_dir, dataset, label, (RESULTS_FILE, csv_name),
                              out_dir=out_dir, overwrite=overwrite)
     counts = None
     if samples is None:
         # the reader itself, not load_split: lost samples must reach evaluate_predictor to be
         # counted (load_split drops them)
-        samples = BopDataset(dataset, split, obj_ids=want, mask=config.mask)
+        samples, _ = open_object_dataset(dataset, split, found, want, mask=config.mask,
+                                         mask_source=mask_source)
         counts = dict(samples.counts)
     if names is None:
-        names = dataset_object_names(dataset) if dataset is not None else {}
+        names = layout_object_names(dataset, found) if dataset is not None else {}
     pred = make_predictor(net, variables, n_iter=n_iter)
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
                              on_empty=lost)
-    res.config.update(bop_csv=str(out_dir / csv_name), dataset_counts=counts)
+    res.config.update(bop_csv=str(out_dir / csv_name), dataset_counts=counts, layout=found,
+                      masks=mask_source if found == "densefusion" else None)
     res.to_json(out_dir / RESULTS_FILE)
     res.write_bop_csv(out_dir / csv_name)
     return res
+
+
+def layout_object_names(root, layout: str | None) -> dict[int, str]:
+    """Object names of a dataset: LineMOD's for DenseFusion's layout, else (BOP, or ``layout``
+    None: not known) :func:`~ssconv_jax.pipelines.instance_task.dataset_object_names`."""
+    if layout == "densefusion":
+        return dict(LINEMOD_NAMES)
+    return dataset_object_names(root)
 
 
 def describe_instance_eval(res, title: str) -> str:
@@ -227,6 +290,8 @@ def describe_instance_eval(res, title: str) -> str:
     n_lost = res.summary()["n_lost"]
     lost = (f" ({n_lost} lost: no valid depth under the mask; --lost {res.config['on_empty']})"
             if n_lost else "")
+    if res.config.get("masks"):  # DenseFusion: which masks segmented the test clouds
+        title = f"{title} ({res.config['masks']} masks)"
     lines = [f"\n{title}: {len(res.rows)} samples{lost}, mean ADD(-S) accuracy "
              f"{100 * res.mean_accuracy:.1f} %", res.table]
     counts = res.config.get("dataset_counts") or {}
@@ -250,9 +315,6 @@ def evaluation_summary(res) -> dict:
 
 
 # ----------------------------------------------------------------------------- prediction
-#: ``predict_instance`` refuses a cloud when more than this fraction of its points falls outside
-#: the network's grid (the pose would be a guess; typically a cloud in millimetres given as metres)
-MAX_DROPPED_FRACTION = 0.5
 
 
 def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_iter=None,
@@ -319,12 +381,19 @@ def trained_equivariance(run_dir, n_samples: int = 16, split: str | None = None,
     non-identity grid rotations."""
     net, variables, config = load_instance_model(run_dir, which)
     if samples is None:
-        samples = load_split(config.dataset, split or config.test_split, config.model.object_ids,
-                             config.mask, progress=False)
+        split = split or config.test_split
+        samples = load_split(config.dataset, split, config.model.object_ids, config.mask,
+                             progress=False, layout=config.layout,
+                             mask_source=_run_test_mask(config) if split == config.test_split else "gt")
     samples = samples[:n_samples]
     rng = np.random.default_rng(0)
     batch = collate([make_example(s, rng, config.model.encoder.n_points, 16) for s in samples])
     return pose_equivariance_error(net, variables, batch)
+
+
+def _run_test_mask(config: InstanceRunConfig) -> str:
+    """The masks of the run's test split: ``test_mask`` for a DenseFusion dataset, else gt."""
+    return config.test_mask if resolve_layout(config.dataset, config.layout) == "densefusion" else "gt"
 
 
 # ----------------------------------------------------------------------------- demo

@@ -24,13 +24,14 @@ from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.core.rotations import geodesic_distance
 from ssconv_jax.data.batching import make_example
 from ssconv_jax.data.readers.bop import read_models_info
-from ssconv_jax.data.readers.linemod_meta import LINEMOD_DIAMETERS_MM, LINEMOD_NAMES
+from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES, is_linemod_models
 from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.heads import vote_axes
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
 from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
+from ssconv_jax.pipelines.sensor_noise import SensorNoise, sensor_noise
 from ssconv_jax.training.losses import point_matching_loss
 from ssconv_jax.training.state import TrainTask
 
@@ -67,9 +68,11 @@ def vote_loss(votes, voters, batch, scale: float, mode: str = "unit"):
 
 def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0.02,
                   so3: bool = False, vote_weight: float = 0.0, evaluate=None,
-                  best_metric: str | None = None) -> TrainTask:
+                  best_metric: str | None = None, noise: SensorNoise | None = None) -> TrainTask:
     """Training task: ADD(-S) point matching of stage 1 plus that of the final pose (the
     paper's loss), optionally plus ``vote_weight`` times :func:`vote_loss` on stage 1.
+    Training batches are rigidly jittered (:func:`augment`) and, with ``noise``, degraded like
+    a real sensor's clouds (:func:`sensor_noise`; None: not at all).
 
     Metrics: ``add1``, ``add2`` (metres), ``votes1``, ``rot_deg`` / ``trans_mm`` (final pose
     errors), ``overflow`` (fraction of samples whose clouds did not fit some capacity) and
@@ -84,6 +87,8 @@ def instance_task(net: InstancePoseNet, rot_deg: float = 5.0, trans_m: float = 0
     def loss(params, batch_stats, batch, rng, train):
         ka, kd = jax.random.split(rng)
         b = augment(batch, ka, rot_deg, trans_m, so3) if train else batch
+        if train and noise is not None:
+            b = sensor_noise(b, jax.random.fold_in(rng, 2), noise)
         out, upd = net.apply({"params": params, "batch_stats": batch_stats},
                              *[b[k] for k in MODEL_KEYS], train=train, rngs={"dropout": kd},
                              mutable=["batch_stats"])
@@ -133,13 +138,6 @@ def _is_synthetic(info: dict) -> bool:
                for o in info)
 
 
-def _is_linemod(info: dict) -> bool:
-    known = [o for o in info if o in LINEMOD_DIAMETERS_MM]
-    return (bool(known) and all(o in LINEMOD_NAMES for o in info)
-            and all(abs(info[o]["diameter"] - LINEMOD_DIAMETERS_MM[o]) <= 0.01 * LINEMOD_DIAMETERS_MM[o]
-                    for o in known))
-
-
 def dataset_object_names(root) -> dict[int, str]:
     """Object names of a BOP dataset, from its ``models/models_info.json``: the synthetic
     library's names for a dataset written by :func:`ssconv_jax.data.synth.bop_scenes.generate_bop_dataset`
@@ -148,7 +146,7 @@ def dataset_object_names(root) -> dict[int, str]:
     info = read_models_info(os.path.join(os.fspath(root), "models", "models_info.json"))
     if _is_synthetic(info):
         return {o: get_object(o).name for o in info}
-    if _is_linemod(info):
+    if is_linemod_models(info):
         return {o: LINEMOD_NAMES[o] for o in info}
     return {o: str(e.get("name", f"obj_{o:06d}")) for o, e in info.items()}
 

@@ -18,6 +18,14 @@ generate for it (:class:`BopDemoData` or :class:`NocsDemoData`).
                    learnt its training shapes (92.7 % within 10 deg 5 cm on held-out
                    training-scene frames) far better than unseen ones. The MLP head: the
                    equivariant one reached 5deg5cm 4.6 / 10deg5cm 19.0 mAP against 27.0 / 42.1.
+``category_gpu``   the original's REAL275 setup (``REAL275/config.yaml``, ``model.py``): 1024-point
+                   clouds on a 64^3 grid of 15 mm voxels (0.96 m), Plain24, the MLP heads, all
+                   levels steered, its losses (rotation: mean of the per-column L2 distances;
+                   translation, size in metres; NOCS L2; weights 1; no vote term) and no
+                   augmentation; Adam lr 0.01 (b1 0.5), batch 64, halved every 10000 steps
+                   (StepLR every 2 epochs of 5000 batches), 100000 steps (20 epochs). Trained on
+                   the synthetic scenes of the demo; for REAL275 set ``dataset`` and
+                   ``train_subsets`` (e.g. [[camera/train, 3], [real/train, 1]]).
 ``tracking_cpu``   <= 15 min on 2 cores: NOCS-style videos (40-frame test videos), the one-stage
                    tracking net; 6 training shapes per class — measured with 24 it tracked worse
                    in the same 800 steps (5deg5cm 27.0 vs 52.4 on the same test videos). The MLP
@@ -44,14 +52,18 @@ from ssconv_jax.models.configs import (
     SteeringConfig,
     tracking_config,
 )
-from ssconv_jax.pipelines.category_run import CategoryRunConfig
+from ssconv_jax.pipelines.category_run import CategoryLoss, CategoryRunConfig
 from ssconv_jax.pipelines.driver import DemoConfig
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
 from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 from ssconv_jax.training.config import TrainConfig
 
-__all__ = ["BopDemoData", "NocsDemoData", "category_cpu", "instance_cpu", "instance_gpu",
-           "tracking_cpu"]
+__all__ = ["INSTANCE_CPU_WEIGHTS", "BopDemoData", "NocsDemoData", "category_cpu", "category_gpu",
+           "instance_cpu", "instance_gpu", "tracking_cpu"]
+
+#: the trained weights of :func:`instance_cpu`'s demo run (``ssconv-jax export`` of its best
+#: checkpoint), shipped with the package: ``ssconv-jax predict --checkpoint demo``
+INSTANCE_CPU_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "instance_cpu.msgpack"
 
 
 @dataclass(frozen=True)
@@ -157,6 +169,21 @@ def category_cpu() -> DemoConfig:
     data = NocsDemoData(n_train_scenes=30, n_test_scenes=6, frames_per_scene=16, workers=2,
                         synth=NocsSynthConfig(train_models=24))
     return DemoConfig("cpu", run, data)
+
+
+def category_gpu() -> DemoConfig:
+    """The category-level run of the original on one GPU (see the module docstring)."""
+    run = CategoryRunConfig(
+        model=CategoryPoseConfig(
+            encoder=EncoderConfig(backbone="plain24", n_points=1024, grid=64, voxel_size=0.015),
+            head=HeadConfig(kind="mlp"), steering=SteeringConfig(levels=None, n_iter=1)),
+        train=TrainConfig(steps=100000, batch_size=64, lr=0.01, b1=0.5, decay_steps=10000,
+                          log_every=100, checkpoint_every=5000, eval_every=5000, out_dir=None),
+        augment_rot_deg=0.0, augment_trans_m=0.0, vote_weight=0.0, nocs_weight=1.0,
+        loss=CategoryLoss.original(), max_points=4096, eval_samples=512)
+    data = NocsDemoData(n_train_scenes=200, n_test_scenes=12, frames_per_scene=16, workers=8,
+                        synth=NocsSynthConfig(train_models=24))
+    return DemoConfig("gpu", run, data)
 
 
 def tracking_cpu() -> DemoConfig:

@@ -15,6 +15,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from ssconv_jax.pipelines.category_predict import predict_many_category
 from ssconv_jax.pipelines.category_run import (
     CategoryRunConfig,
     demo_category,
@@ -23,6 +24,7 @@ from ssconv_jax.pipelines.category_run import (
     train_category,
 )
 from ssconv_jax.pipelines.driver import DemoConfig, Report
+from ssconv_jax.pipelines.instance_predict import predict_many_instance
 from ssconv_jax.pipelines.instance_run import (
     InstanceRunConfig,
     demo_instance,
@@ -32,7 +34,14 @@ from ssconv_jax.pipelines.instance_run import (
     predict_instance,
     train_instance,
 )
-from ssconv_jax.pipelines.presets import category_cpu, instance_cpu, instance_gpu, tracking_cpu
+from ssconv_jax.pipelines.presets import (
+    category_cpu,
+    category_gpu,
+    instance_cpu,
+    instance_gpu,
+    tracking_cpu,
+)
+from ssconv_jax.pipelines.tracking_predict import track_frames_folder
 from ssconv_jax.pipelines.tracking_run import (
     TrackingRunConfig,
     demo_tracking,
@@ -40,6 +49,7 @@ from ssconv_jax.pipelines.tracking_run import (
     evaluate_tracking,
     train_tracking,
 )
+from ssconv_jax.training.export import is_exported, load_exported
 from ssconv_jax.training.run_files import CONFIG_FILE
 
 __all__ = ["TASKS", "DemoConfig", "Report", "TaskSpec", "get_task", "task_of_run"]
@@ -59,7 +69,14 @@ class TaskSpec:
         ``.summary``); existing results are replaced only with ``overwrite``.
     demo(out_dir, preset="cpu", *, progress=True, overrides=None, resume=True) -> Report.
     predict(run_dir, points, rgb=None, obj_id=None, n_iter=None, which="best") -> dict, or None
-        where the task has no single-cloud prediction.
+        where the task has no single-cloud prediction (``run_dir``: a run folder or its
+        exported file, as for every function here that reads a run).
+    predict_many(run_dir, detections, *, out_dir, batch_size, n_iter, which, viz_dir, models,
+        progress) -> Report: poses of many segmented objects (a dataset split or a folder of
+        frames) in one compiled batch shape, with result files; None where the task has none.
+    track(run_dir, *, frames, init, out_dir, which, viz_dir, progress, overwrite) -> Report:
+        one object tracked through a frames folder from its initial pose file ``init``; None
+        where the task does not track.
     """
 
     name: str
@@ -69,6 +86,8 @@ class TaskSpec:
     evaluate: Callable
     demo: Callable
     predict: Callable | None = None
+    predict_many: Callable | None = None
+    track: Callable | None = None
 
 
 def _reporting(evaluate: Callable, describe: Callable, summarize: Callable) -> Callable:
@@ -105,15 +124,16 @@ TASKS: dict[str, TaskSpec] = {
     "instance": TaskSpec(
         "instance", InstanceRunConfig, _instance_presets(), train_instance,
         _reporting(evaluate_instance, describe_instance_eval, evaluation_summary),
-        _demo(demo_instance, _instance_presets()), predict_instance),
+        _demo(demo_instance, _instance_presets()), predict_instance, predict_many_instance),
     "category": TaskSpec(
-        "category", CategoryRunConfig, {"cpu": category_cpu}, train_category,
+        "category", CategoryRunConfig, {"cpu": category_cpu, "gpu": category_gpu}, train_category,
         _reporting(evaluate_category, describe_category_eval, lambda r: r["summary"]),
-        _demo(demo_category, {"cpu": category_cpu})),
+        _demo(demo_category, {"cpu": category_cpu, "gpu": category_gpu}),
+        predict_many=predict_many_category),
     "tracking": TaskSpec(
         "tracking", TrackingRunConfig, {"cpu": tracking_cpu}, train_tracking,
         _reporting(evaluate_tracking, describe_tracking_eval, lambda r: r["summary"]),
-        _demo(demo_tracking, {"cpu": tracking_cpu})),
+        _demo(demo_tracking, {"cpu": tracking_cpu}), track=track_frames_folder),
 }
 
 
@@ -125,11 +145,15 @@ def get_task(name: str) -> TaskSpec:
 
 
 def task_of_run(run_dir) -> str:
-    """The task of a run folder (``meta["task"]`` of its config.json)."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
-    task = (json.loads(path.read_text()).get("meta") or {}).get("task")
+    """The task of a run folder (``meta["task"]`` of its config.json), or of a file exported
+    from one (``ssconv-jax export``)."""
+    if is_exported(run_dir):
+        task = load_exported(run_dir)[0].get("task")
+    else:
+        path = Path(run_dir) / CONFIG_FILE
+        if not path.exists():
+            raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+        task = (json.loads(path.read_text()).get("meta") or {}).get("task")
     if task not in TASKS:
         raise ValueError(f"{run_dir}: config.json names no known task ({task!r}); known: "
                          f"{', '.join(TASKS)}")

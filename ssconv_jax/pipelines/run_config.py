@@ -4,7 +4,8 @@
   run config's ``__post_init__`` calls it; messages name the field);
 * :func:`apply_overrides` - ``--set section.key=value`` overrides;
 * :func:`config_differences` - what a resumed run's given config changes against the saved one;
-* :func:`restore_run` - (meta, variables) of a run folder of a task.
+* :func:`restore_run` - (meta, variables) of a run folder of a task, or of its exported file;
+* :func:`export_run` - a run folder's parameters-only file (``ssconv-jax export``).
 
 The run configs themselves are dataclasses with :class:`~ssconv_jax.common.config.ConfigMixin`
 (one generic, typed and validated ``from_dict`` / ``to_dict`` / ``load``).
@@ -12,6 +13,7 @@ The run configs themselves are dataclasses with :class:`~ssconv_jax.common.confi
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from pathlib import Path
@@ -26,10 +28,11 @@ from ssconv_jax.training.checkpoints import (
     latest_step,
     restore_checkpoint,
 )
+from ssconv_jax.training.export import is_exported, load_exported, save_exported
 from ssconv_jax.training.run_files import CONFIG_FILE, load_run_config
 
 __all__ = ["RUN_LOCAL_KEYS", "apply_overrides", "check_run_fields", "config_differences",
-           "restore_run"]
+           "export_run", "restore_run"]
 
 #: keys of a run config's dict that describe where and how a call runs, not what it trains:
 #: they never make a resumed run "different"
@@ -131,18 +134,34 @@ def config_differences(saved: dict, given: dict, allow_more_steps: bool = True) 
 
 
 def restore_run(run_dir, task: str, which: str = "best"):
-    """(meta of config.json, variables {"params", "batch_stats"}) of a run folder of ``task``;
-    ``which`` = "best" (falls back to the latest checkpoint when the run has no best/, or its
-    best does not restore) or "latest" (the newest step that restores). Clear errors for a
-    missing folder, another task's run or no checkpoint; a skipped step is a one-line warning."""
+    """(meta of config.json, variables {"params", "batch_stats"}) of a run folder of ``task``,
+    or of a file exported from one (:func:`export_run`; it holds one set of variables, so
+    ``which`` does not apply to it); ``which`` = "best" (falls back to the latest checkpoint
+    when the run has no best/, or its best does not restore) or "latest" (the newest step that
+    restores). Clear errors for a missing folder, another task's run or no checkpoint; a skipped
+    step is a one-line warning."""
+    if which not in ("best", "latest"):
+        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
     run_dir = Path(run_dir)
+    if is_exported(run_dir):
+        meta, variables, _ = load_exported(run_dir)
+        _check_task(run_dir, meta, task)
+        return meta, variables
     if not (run_dir / CONFIG_FILE).exists():
         raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
     _, meta = load_run_config(run_dir)
+    _check_task(run_dir, meta, task)
+    _, variables = _restore_variables(run_dir, which)
+    return meta, variables
+
+
+def _check_task(where, meta: dict, task: str) -> None:
     if meta.get("task") != task:
-        raise ValueError(f"checkpoint: {run_dir} holds a {meta.get('task')!r} run, not {task!r}")
-    if which not in ("best", "latest"):
-        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
+        raise ValueError(f"checkpoint: {where} holds a {meta.get('task')!r} run, not {task!r}")
+
+
+def _restore_variables(run_dir: Path, which: str):
+    """(step, {"params", "batch_stats"}) of the checkpoint ``which`` of a run folder."""
     where = run_dir / BEST_DIR
     if which == "latest" or not where.exists() or latest_step(where) is None:
         where = run_dir / CHECKPOINT_DIR
@@ -153,6 +172,32 @@ def restore_run(run_dir, task: str, which: str = "best"):
     except CheckpointRestoreError as exc:
         if where.name != BEST_DIR or latest_step(run_dir / CHECKPOINT_DIR) is None:
             raise
-        warnings.warn(f"{exc}; using the latest checkpoint instead", stacklevel=2)
+        warnings.warn(f"{exc}; using the latest checkpoint instead", stacklevel=3)
         ckpt = restore_checkpoint(run_dir / CHECKPOINT_DIR)
-    return meta, {"params": ckpt["params"], "batch_stats": ckpt["batch_stats"]}
+    return int(ckpt["step"]), {"params": ckpt["params"], "batch_stats": ckpt["batch_stats"]}
+
+
+def export_run(run_dir, out, which: str = "best") -> dict:
+    """Write the parameters-only file ``out`` of a run folder (params + batch_stats of its
+    ``which`` checkpoint, as :func:`restore_run` picks it, and its config.json; format:
+    :mod:`ssconv_jax.training.export`), which :func:`restore_run` (so ``predict`` and
+    ``evaluate``) accepts in place of the folder. Returns {"path", "bytes", "step", "task"}."""
+    run_dir = Path(run_dir)
+    if which not in ("best", "latest"):
+        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
+    if is_exported(run_dir):
+        raise ValueError(f"run_dir: {run_dir} is already an exported file")
+    path = run_dir / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"out: {out} is a folder; give the file to write")
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    _, meta = load_run_config(run_dir)  # validates it (and warns about old key names)
+    step, variables = _restore_variables(run_dir, which)
+    save_exported(out, variables, config, {"run": str(run_dir), "checkpoint": which, "step": step})
+    return {"path": out, "bytes": out.stat().st_size, "step": step, "task": meta.get("task")}

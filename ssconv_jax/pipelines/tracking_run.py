@@ -12,13 +12,16 @@
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from ssconv_jax.common.config import ConfigMixin
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.readers.nocs import NocsDataset
+from ssconv_jax.data.readers.nocs_results import write_result_npz
 from ssconv_jax.metrics.tracking import PROTOCOLS, TrackingEval, protocols_table, tracking_metrics
 from ssconv_jax.models.category import CategoryPoseNet
 from ssconv_jax.models.configs import CategoryPoseConfig, tracking_config
@@ -40,6 +43,7 @@ __all__ = ["EVAL_PROTOCOLS", "TrackingRunConfig", "demo_tracking", "describe_tra
            "train_tracking"]
 
 RESULTS_FILE = "tracking_results.json"
+SEQUENCES_DIR = "sequences"
 #: what ``evaluate_tracking(protocol=...)`` takes: one of the metric protocols, or both
 EVAL_PROTOCOLS = ("both", *PROTOCOLS)
 
@@ -162,7 +166,8 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     ground truth plus +-init_noise_m) and score the tracks of the trained classes (or of
     ``objects``) under ``protocol`` ("exact": ours, "6pack": 6-PACK's benchmark.py, "both":
     side by side; :mod:`ssconv_jax.metrics.tracking`). Writes ``tracking_results.json`` (its
-    "metrics": {protocol: metrics}) into ``out_dir`` (default:
+    "metrics": {protocol: metrics}) and ``sequences/<scene>_inst<id>.npz`` (each track's poses,
+    which ``ssconv-jax score`` re-scores under either protocol) into ``out_dir`` (default:
     :func:`~ssconv_jax.pipelines.driver.eval_folder`; results already there are replaced only
     with ``overwrite``, else FileExistsError before anything is computed); returns {"metrics":
     {protocol: TrackingEval}, "table", "summary"}.
@@ -175,8 +180,8 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     split = split or config.test_split
     if dataset is None:
         raise ValueError("dataset: the run has no dataset; give one")
-    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE,), out_dir=out_dir,
-                             overwrite=overwrite)
+    out_dir = results_folder(run_dir, dataset, split, (RESULTS_FILE, SEQUENCES_DIR),
+                             out_dir=out_dir, overwrite=overwrite)
     ds = NocsDataset(dataset, split)
     pred = make_category_predictor(model, variables)
     res = track_dataset(pred, ds, model.object_ids, model.encoder.n_points, config.track_batch, seed=seed,
@@ -186,8 +191,23 @@ def evaluate_tracking(run_dir, *, dataset=None, split: str | None = None, object
     summary = {"fps": res["fps"], "objects_per_second": res["objects_per_second"],
                "frames": res["frames"], "tracks": len(tracks),
                "metrics": {name: ev.to_dict() for name, ev in evals.items()}}
+    _save_sequences(out_dir / SEQUENCES_DIR, tracks)
     write_json(out_dir / RESULTS_FILE, summary)
     return {"metrics": evals, "table": tracking_table(evals), "summary": summary}
+
+
+def _save_sequences(folder: Path, tracks) -> None:
+    """One ``.npz`` per track (:mod:`~ssconv_jax.data.readers.nocs_results`' tracking keys); a
+    folder of an earlier evaluation is replaced whole."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    for t in tracks:
+        init = t.get("init") or {}
+        write_result_npz(folder / f"{t['scene']}_inst{int(t['inst_id'])}.npz", {
+            "class_id": np.asarray(t["class_id"]), "pred_RTs": t["pred_RTs"],
+            "pred_scales": t["pred_scales"], "gt_RTs": t["gt_RTs"], "gt_scales": t["gt_scales"],
+            "handle_visible": t["handle_visible"], "init_pred_RT": init.get("pred_RT"),
+            "init_gt_RT": init.get("gt_RT"), "init_gt_scales": init.get("gt_scales")})
 
 
 def describe_tracking_eval(out: dict, title: str) -> str:

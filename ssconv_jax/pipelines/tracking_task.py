@@ -29,8 +29,8 @@ from ssconv_jax.pipelines.category_task import compose_srt, decompose_srt
 from ssconv_jax.pipelines.scaffold import StepBatches, collate_examples
 
 __all__ = ["TrackingBatches", "TrackingSample", "box_crop", "closest_symmetric_rotation",
-           "crop_region_points", "load_tracking_samples", "normalise", "track_dataset", "track_sequence",
-           "tracking_example"]
+           "compose_relative", "crop_region_points", "frame_rng", "load_tracking_samples", "normalise",
+           "track_crop", "track_dataset", "track_sequence", "tracking_example"]
 
 
 def closest_symmetric_rotation(R_ref, R) -> np.ndarray:
@@ -175,6 +175,48 @@ class TrackingBatches(StepBatches):
             size_log=size_log, enlarge=enlarge), seed)
 
 
+def frame_rng(seed: int, frame: int) -> np.random.Generator:
+    """The generator that draws a tracked object's points in frame ``frame`` of a sequence:
+    SeedSequence([seed, 19, frame]), fresh for every object, so that an object's track does not
+    depend on the other objects tracked beside it (``predict --init`` reproduces the
+    evaluation's track of one object)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), 19, int(frame)]))
+
+
+def track_crop(depth_m, color, K, R, t, size, n_points: int, rng, enlarge: float = 1.3,
+               min_points: int = 8, mask=None):
+    """The tracking net's input for one object in a new frame, given its previous estimate
+    (R (3, 3), t (3,) metres, size (3,) metres): the depth pixels inside the previous box
+    enlarged to a cube of ``enlarge`` x its longest side (steps 1-2 of the module docstring),
+    ``n_points`` of them drawn with ``rng``, normalised. ``depth_m`` (H, W) metres (0 = none),
+    ``color`` (H, W, 3) uint8 or None (grey points); ``mask`` (H, W) bool, optional: only its
+    pixels count (a user's segmentation). Returns (points (n, 3), rgb (n, 3)) or None when the
+    crop holds fewer than ``min_points`` points (the caller keeps the estimate)."""
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    if mask is not None:
+        depth_m = np.where(mask, depth_m, 0).astype(depth_m.dtype)
+    if color is None:  # no colour image: every point mid-grey
+        color = np.full(depth_m.shape + (3,), 128, np.uint8)
+    half = 0.5 * enlarge * float(np.max(size))
+    pts, cols = crop_region_points(depth_m, color, K, R, t, half)
+    keep = box_crop(pts, R, t, size, enlarge)
+    if int(keep.sum()) < min_points:
+        return None
+    pts, cols = pts[keep], cols[keep]
+    idx, _ = choose_indices(len(pts), n_points, rng)
+    return normalise(pts[idx], R, t, float(np.linalg.norm(size))), cols[idx]
+
+
+def compose_relative(R, t, size, Rd, td, sd):
+    """The new estimate from the previous one (R, t, size; metres) and the net's relative pose
+    (Rd, td, sd, in units of the previous box diagonal sigma = |size|), step 4 of the module
+    docstring: (R Rd, t + sigma R td, sigma sd)."""
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    Rd, td, sd = (np.asarray(a, np.float64) for a in (Rd, td, sd))
+    sigma = float(np.linalg.norm(size))
+    return R @ Rd, t + sigma * R @ td, sigma * sd
+
+
 def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
                    init_noise_m: float = 0.02, enlarge: float = 1.3, seed: int = 0,
                    min_points: int = 8) -> dict:
@@ -183,15 +225,17 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
     ``predict(batch) -> dict(R, t, s)`` is the tracking net (relative pose, normalised units);
     all objects of a frame go through it as one batch of ``batch_size`` rows (padded, so it
     compiles once). The initial estimate is the first frame's ground truth with uniform
-    +-``init_noise_m`` per translation axis. When a crop holds fewer than ``min_points`` points
-    the estimate is kept. Returns {"tracks": [per-instance dict with class_id, pred_RTs (F-1, 4, 4),
+    +-``init_noise_m`` per translation axis (drawn with SeedSequence([seed, 17])). Each frame
+    f >= 1 crops every object with :func:`track_crop` (its points drawn with
+    :func:`frame_rng` (seed, f)); when a crop holds fewer than ``min_points`` points the
+    estimate is kept. Returns {"tracks": [per-instance dict with class_id, pred_RTs (F-1, 4, 4),
     pred_scales, gt_RTs, gt_scales, handle_visible, present (F-1,) bool, init {pred_RT, gt_RT,
     gt_scales}: the first frame's estimate and truth, which only the 6-PACK protocol scores],
     "seconds": time of frames 1.. (crop + network + compose, excluding the first network call),
     "frames": F - 1}.
     """
 
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 17]))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 17]))  # the initial noise
     first = frames[0]
     if first.gt is None:
         raise ValueError(f"frames: {first.prefix} has no _gt.json to initialise the tracks")
@@ -214,16 +258,12 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
         t0 = time.perf_counter()
         ex, which = [], []
         for j, st in enumerate(state):
-            half = 0.5 * enlarge * float(np.max(st["size"]))
-            pts, cols = crop_region_points(frame.depth_m, frame.color, frame.K, st["R"], st["t"], half)
-            keep = box_crop(pts, st["R"], st["t"], st["size"], enlarge)
-            if int(keep.sum()) < min_points:
+            crop = track_crop(frame.depth_m, frame.color, frame.K, st["R"], st["t"], st["size"],
+                              n_points, frame_rng(seed, f), enlarge, min_points)
+            if crop is None:
                 continue
-            pts, cols = pts[keep], cols[keep]
-            idx, _ = choose_indices(len(pts), n_points, rng)
-            sigma = float(np.linalg.norm(st["size"]))
-            ex.append({"points": normalise(pts[idx], st["R"], st["t"], sigma), "rgb": cols[idx],
-                       "obj_id": np.int32(st["class_id"]), "valid": np.bool_(True)})
+            ex.append({"points": crop[0], "rgb": crop[1], "obj_id": np.int32(st["class_id"]),
+                       "valid": np.bool_(True)})
             which.append(j)
         if ex:
             pad = batch_size - len(ex)
@@ -231,11 +271,8 @@ def track_sequence(predict, frames, object_ids, n_points: int, batch_size: int,
             out = predict(collate_examples(ex, object_ids))
             for row, j in enumerate(which):
                 st = state[j]
-                sigma = float(np.linalg.norm(st["size"]))
-                Rd, td, sd = (np.asarray(out[k][row], np.float64) for k in ("R", "t", "s"))
-                st["t"] = st["t"] + sigma * st["R"] @ td
-                st["R"] = st["R"] @ Rd
-                st["size"] = sigma * sd
+                st["R"], st["t"], st["size"] = compose_relative(
+                    st["R"], st["t"], st["size"], *(out[k][row] for k in ("R", "t", "s")))
         dt = time.perf_counter() - t0
         if n_calls or not ex:
             seconds += dt

@@ -8,6 +8,10 @@ non-finite floats written as null, atomic rewrites)::
     log.jsonl     one JSON object a line: {"step", "loss", "lr", "grad_norm", "samples_per_s",
                   "time", ...task metrics} and {"step", "eval": {...}}
     training.png  plot_log(log.jsonl)
+
+Run configs written under older key names still load: :data:`RENAMED_KEYS` (the one table of
+renamed run-config keys) moves them to the current names, with one warning per file
+(:func:`parse_run_config`).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -22,17 +27,38 @@ from typing import Any
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ssconv_jax.common.config import ConfigError
+from ssconv_jax.common.config import ConfigError, rename_keys
 from ssconv_jax.common.jsonio import dumps, write_json
 from ssconv_jax.common.versions import package_versions
 from ssconv_jax.training.config import TrainConfig
 
-__all__ = ["CONFIG_FILE", "LOG_FILE", "PLOT_FILE", "load_run_config", "log_line", "plot_log", "read_log",
-           "save_run_config", "truncate_log"]
+__all__ = ["CONFIG_FILE", "LOG_FILE", "PLOT_FILE", "RENAMED_KEYS", "load_run_config", "log_line",
+           "parse_run_config", "plot_log", "read_log", "save_run_config", "truncate_log"]
 
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.jsonl"
 PLOT_FILE = "training.png"
+
+
+#: Run-config keys renamed since runs were first saved: (old dotted key, new dotted key[, a value
+#: conversion of common.config.KEY_CONVERSIONS]), applied in order to the run configs of
+#: ``meta["run"]`` / ``meta["given"]`` (all tasks: the pose network is ``model`` in each).
+#: Commit f2d6062 ("models: composed configs") split the flat pose-network config into encoder /
+#: head / steering parts; ``two_stage`` comes first (a one-stage network's old steering keys are
+#: then dropped), ``head`` (a string then) before ``head_hidden``.
+RENAMED_KEYS = (
+    ("model.two_stage", "model.steering", "flag_to_section"),
+    ("model.head", "model.head.kind"),
+    ("model.head_hidden", "model.head.hidden"),
+    *((f"model.{k}", f"model.encoder.{k}") for k in (
+        "backbone", "variant", "voxel_size", "grid", "n_points", "input_capacity",
+        "level_capacities", "interpolation", "dropout", "bn_momentum", "dataflow")),
+    ("model.steer_levels", "model.steering.levels"),
+    ("model.steer_capacities", "model.steering.capacities"),
+    ("model.dilate_capacities", "model.steering.dilate_capacities"),
+    ("model.n_iter", "model.steering.n_iter"),
+    ("model.steer_voxel_size", "model.steering.voxel_size"),  # category networks
+)
 
 
 def save_run_config(out_dir: str | os.PathLike, config: TrainConfig, meta: Mapping[str, Any] | None) -> Path:
@@ -44,21 +70,37 @@ def save_run_config(out_dir: str | os.PathLike, config: TrainConfig, meta: Mappi
 
 def load_run_config(out_dir: str | os.PathLike) -> tuple[TrainConfig, dict[str, Any]]:
     """(TrainConfig, meta dict) from a run folder's ``config.json``; a file that is not valid
-    JSON or whose ``train`` section does not validate is a ConfigError naming the file."""
+    JSON or whose ``train`` section does not validate is a ConfigError naming the file. Old key
+    names are moved to the current ones (:func:`parse_run_config`)."""
     path = Path(out_dir) / CONFIG_FILE
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    return parse_run_config(data, path)
+
+
+def parse_run_config(data, where) -> tuple[TrainConfig, dict[str, Any]]:
+    """(TrainConfig, meta dict) of the parsed content of a ``config.json`` (``where`` names it in
+    errors and warnings). Keys of :data:`RENAMED_KEYS` under an older name in ``meta["run"]`` /
+    ``meta["given"]`` are moved to the current name, with one warning listing them."""
     if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
-        raise ConfigError(f"{path}: not a run config (no 'train' section)")
+        raise ConfigError(f"{where}: not a run config (no 'train' section)")
     meta = data.get("meta") or {}
     if not isinstance(meta, dict):
-        raise ConfigError(f"{path}: 'meta' must be a mapping")
+        raise ConfigError(f"{where}: 'meta' must be a mapping")
+    meta, moved = dict(meta), []
+    for part in ("run", "given"):
+        if isinstance(meta.get(part), dict):
+            meta[part], done = rename_keys(meta[part], RENAMED_KEYS, f"{where}: meta.{part}")
+            moved += [m for m in done if m not in moved]
+    if moved:
+        warnings.warn(f"{where}: written with older key names, read as the current ones ("
+                      + ", ".join(moved) + ")", stacklevel=3)
     try:
-        return TrainConfig.from_dict(data["train"]), dict(meta)
+        return TrainConfig.from_dict(data["train"]), meta
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def log_line(row: Mapping[str, Any]) -> str:

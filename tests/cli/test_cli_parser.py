@@ -13,7 +13,8 @@ from ssconv_jax.cli import build_parser, main, version_text
 # its module-scoped (or cached) runs and networks are built once: keep its tests on one worker
 pytestmark = pytest.mark.xdist_group("cli_runs")
 
-COMMANDS = {"selftest", "synth", "demo", "train", "evaluate", "predict", "config"}
+COMMANDS = {"selftest", "synth", "demo", "train", "evaluate", "predict", "export", "config",
+            "convert-nocs", "score"}
 
 
 def _subparsers(parser):

@@ -298,7 +298,9 @@ def test_a_run_that_died_before_its_first_checkpoint_is_not_resumed(interrupted_
     lines = stderr_lines(capsys)
     assert len(lines) == 2 and lines[0].startswith("ssconv-jax train: warning: "), lines
     assert "that run saved no checkpoint; starting afresh with the given settings" in lines[0]
-    assert "error: " in lines[1] and os.path.join(str(bop), "models", "models_info.json") in lines[1]
+    # the given dataset root is named, with the file a BOP root lacks
+    assert "error: " in lines[1] and f"{bop}: neither a BOP dataset" in lines[1]
+    assert "models/models_info.json" in lines[1]
     assert file_tree(run) == before
 
 

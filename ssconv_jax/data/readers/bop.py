@@ -23,7 +23,8 @@ bop_toolkit's rules (``bop_toolkit_lib/dataset_params.py``) followed here:
 - ``min_visib_fract``: annotations less visible (``scene_gt_info.json``) are skipped (the BOP
   evaluation uses 0.1); :attr:`BopDataset.counts` reports how many.
 - symmetric objects (ADD-S): bop_toolkit's fixed per-dataset lists (:data:`BOP_SYMMETRIC_IDS`)
-  for the datasets it knows (by folder name), else ``models_info.json``'s symmetries.
+  for the datasets it knows (by folder name; ``lm`` / ``lmo`` also by their models' diameters),
+  else ``models_info.json``'s symmetries.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 from PIL import Image
 
 from ssconv_jax.data.io.errors import DatasetFormatError
+from ssconv_jax.data.readers.linemod_meta import is_linemod_models
 from ssconv_jax.data.sample import (
     ObjectDataset,
     ObjectModelInfo,
@@ -71,6 +73,11 @@ BOP_SYMMETRIC_IDS: dict[str, tuple[int, ...]] = {
     "hope": (),
     "handal": (26, 35, 36, 37, 38, 39, 40),
 }
+
+#: folder names of BOP's LineMOD datasets: their list applies only to LineMOD's own models
+#: (checked by diameter), so that other objects written to a folder of that name keep the
+#: symmetries of their models_info
+LINEMOD_FOLDERS = ("lm", "lmo")
 
 #: the file at the dataset root listing the BOP 2019+ test targets
 TEST_TARGETS_FILE = "test_targets_bop19.json"
@@ -251,7 +258,8 @@ class BopDataset(ObjectDataset):
         on_empty: what iteration does with an annotation whose mask selects no valid depth:
             ``"raise"`` (default) or ``"skip"``. Indexing always raises :class:`EmptySampleError`.
         symmetric_ids: the objects scored with ADD-S: None (default) = :data:`BOP_SYMMETRIC_IDS`
-            of the dataset when bop_toolkit keeps a list for it, else the objects whose
+            of the dataset when bop_toolkit keeps a list for it (for ``lm`` / ``lmo`` only when
+            the models are LineMOD's, by diameter: :data:`LINEMOD_FOLDERS`), else the objects whose
             ``models_info.json`` entry declares a symmetry; ``"models_info"`` = always the
             latter; a collection of ids = exactly those.
         test_targets: with a ``test_targets_bop19.json`` at the root and a ``test*`` split, read
@@ -311,7 +319,8 @@ class BopDataset(ObjectDataset):
 
     def _resolve_symmetric(self, symmetric_ids) -> tuple[frozenset, str]:
         """(ids scored with ADD-S, where the list came from); see the class docstring."""
-        if symmetric_ids is None and self.name in BOP_SYMMETRIC_IDS:
+        if symmetric_ids is None and self.name in BOP_SYMMETRIC_IDS and (
+                self.name not in LINEMOD_FOLDERS or is_linemod_models(self.models_info)):
             return frozenset(BOP_SYMMETRIC_IDS[self.name]), "bop_toolkit"
         if symmetric_ids is None or (isinstance(symmetric_ids, str)
                                      and symmetric_ids == "models_info"):

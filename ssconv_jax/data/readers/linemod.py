@@ -59,15 +59,20 @@ class LinemodDataset(ObjectDataset):
     Args:
         root: the ``Linemod_preprocessed`` folder.
         split: ``"train"`` or ``"test"`` (frames listed in ``train.txt`` / ``test.txt``).
-        obj_ids: object folders to read (default: the 13-object protocol).
+        obj_ids: object folders to read (default None: the objects of the 13-object protocol
+            whose ``data/XX`` folder exists; bowl (3) and cup (7) only when asked for).
         mask_source: ``"gt"`` (data/XX/mask) or ``"segnet"`` (segnet_results, test masks
             predicted by DenseFusion's segmentation network).
         symmetric_ids: objects scored with ADD-S (default: eggbox and glue).
         on_empty: iteration over an annotation whose mask selects no valid depth: ``"raise"``
             (default) or ``"skip"``; indexing always raises :class:`EmptySampleError`.
+
+    Attributes:
+        obj_ids: the objects read. counts: {"annotations": frames listed in the split files of
+        those objects, "read": in the index} (the BOP reader's keys; nothing is filtered here).
     """
 
-    def __init__(self, root, split: str = "test", obj_ids=LINEMOD_13, mask_source: str = "gt",
+    def __init__(self, root, split: str = "test", obj_ids=None, mask_source: str = "gt",
                  symmetric_ids=LINEMOD_SYMMETRIC, on_empty: str = "raise"):
         check_choice("split", split, ("train", "test"))
         check_choice("mask_source", mask_source, ("gt", "segnet"))
@@ -79,10 +84,13 @@ class LinemodDataset(ObjectDataset):
         self.symmetric_ids = frozenset(int(i) for i in symmetric_ids)
         info_path = os.path.join(self.root, "models", "models_info.yml")
         self.models_info = int_keyed(read_yaml(info_path), info_path, "models_info")
+        if obj_ids is None:
+            obj_ids = self.protocol_objects()
+        self.obj_ids = tuple(int(o) for o in obj_ids)
         self.index: list[tuple[int, int, int]] = []  # (obj_id, frame, gt index)
         self._gt: dict[int, dict] = {}
         self._cam: dict[int, dict] = {}
-        for obj_id in (int(o) for o in obj_ids):
+        for obj_id in self.obj_ids:
             if obj_id not in self.models_info:
                 raise DatasetFormatError(info_path, f"unknown object id {obj_id}; known: "
                                                     f"{sorted(self.models_info)}")
@@ -104,7 +112,18 @@ class LinemodDataset(ObjectDataset):
                 self.index.append((obj_id, frame, poses[frame][2]))
             self._gt[obj_id] = poses
             self._cam[obj_id] = cams
+        self.counts = {"annotations": len(self.index), "read": len(self.index)}
         self._models: dict[int, ObjectModelInfo] = {}
+
+    def protocol_objects(self) -> tuple[int, ...]:
+        """The objects of the 13-object protocol (:data:`LINEMOD_13`) that have a ``data/XX``
+        folder; DatasetFormatError naming ``data/`` when none has."""
+        found = tuple(o for o in LINEMOD_13 if os.path.isdir(self.folder(o)))
+        if not found:
+            raise DatasetFormatError(os.path.join(self.root, "data"),
+                                     "no object folder of the LineMOD protocol (01, 02, 04, ...) "
+                                     "found")
+        return found
 
     @staticmethod
     def _pick(gt: dict, frame: int, obj_id: int, path: str):

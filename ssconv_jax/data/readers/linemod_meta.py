@@ -47,3 +47,14 @@ LINEMOD_DIAMETERS_MM: dict[int, float] = {
 #: LineMOD (Kinect) intrinsics at 640 x 480: fx, fy, cx, cy.
 LINEMOD_INTRINSICS: tuple[float, float, float, float] = (572.4114, 573.57043, 325.2611, 242.04899)
 LINEMOD_IMAGE_SIZE: tuple[int, int] = (640, 480)
+
+
+def is_linemod_models(models_info: dict) -> bool:
+    """Whether a ``models_info`` ({obj_id: {"diameter": mm, ...}}) describes LineMOD's models:
+    every id is a LineMOD id and the diameters of the 13-protocol objects among them are
+    LineMOD's (within 1 %). A dataset merely named like LineMOD (e.g. our synthetic objects
+    written to a folder ``lm``) is not."""
+    known = [o for o in models_info if o in LINEMOD_DIAMETERS_MM]
+    return (bool(known) and all(o in LINEMOD_NAMES for o in models_info)
+            and all(abs(float(models_info[o]["diameter"]) - LINEMOD_DIAMETERS_MM[o])
+                    <= 0.01 * LINEMOD_DIAMETERS_MM[o] for o in known))

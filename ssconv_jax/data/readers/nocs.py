@@ -5,10 +5,17 @@ Layout (see notes/DATASETS.md)::
     root/camera/{train,val}/<5 digits>/<4 digits>_{color,coord,depth,mask}.png, _meta.txt
     root/real/{train,test}/scene_<N>/<4 digits>_{color,coord,depth,mask}.png, _meta.txt
     root/real/{train,test}/scene_<N>/<4 digits>_gt.json      (ours only: poses, no pickle)
+    root/camera_full_depths/{train,val}/<5 digits>/<4 digits>_composed.png  (optional)
     root/gts/{val,real_test}/results_*.pkl                   (published GT; pickles, opt-in)
     root/obj_models/{real_train,real_test,...}/<model_name>.obj
 
-* color: RGB uint8. depth: uint16 millimetres (0 = missing), or 3-channel with value = G*256 + R.
+Both folder spellings are read: NOCS's own ``real/`` and ``camera/``, and ``Real/`` and
+``CAMERA/`` as the original SS-Conv, SPD and DualPoseNet lay them out. CAMERA frames take their
+depth from the composed depth (real background + rendered objects, which the original trains
+on) when ``camera_full_depths`` holds it, else from ``_depth.png``.
+
+* color: RGB uint8. depth: uint16 millimetres (0 = missing), or 3-channel with value = G*256 + R
+  (there 32001 marks "no depth", as the original's ``load_depth`` reads it).
 * mask: uint8, pixel = instance id (1-based), 255 = background (3-channel masks: the R channel).
 * coord: uint8 RGB, NOCS = RGB / 255 with the z channel flipped (z = 1 - B/255). Pixels outside
   the objects are 0 in the png (so z decodes to 1 there): only pixels inside a mask mean anything.
@@ -26,7 +33,6 @@ import glob
 import io
 import math
 import os
-import pickle
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -36,6 +42,7 @@ from PIL import Image
 
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.io.errors import DatasetFormatError
+from ssconv_jax.data.readers.nocs_pickles import load_pickle
 from ssconv_jax.data.sample import (
     EmptySampleError,
     as_matrix,
@@ -55,6 +62,11 @@ NOCS_SYMMETRIC = (1, 2, 4)
 NOCS_MUG = 6
 NOCS_SUBSETS = ("real/train", "real/test", "camera/train", "camera/val")
 NOCS_GT_SPLITS = ("val", "real_test")
+#: the spellings of each source folder found in the wild (first: NOCS's own)
+SOURCE_FOLDERS = {"real": ("real", "Real"), "camera": ("camera", "CAMERA")}
+COMPOSED_DEPTH_DIR = "camera_full_depths"
+#: value of a 3-channel (encoded) depth png where there is no depth (the original maps it to 0)
+ENCODED_DEPTH_INVALID = 32001
 REAL_INTRINSICS = np.array([[591.0125, 0.0, 322.525], [0.0, 590.16775, 244.11084], [0.0, 0.0, 1.0]])
 CAMERA_INTRINSICS = np.array([[577.5, 0.0, 319.5], [0.0, 577.5, 239.5], [0.0, 0.0, 1.0]])
 NOCS_IMAGE_SIZE = (640, 480)  # width, height
@@ -86,8 +98,8 @@ class NocsGT:
     """Our ``_gt.json``: per annotated instance (class_id > 0, meta.txt order) the pose and size.
 
     Attributes: inst_ids, class_ids (n,) int; model_names (n,) str; RTs (n, 4, 4) float64 sRT;
-    scales (n, 3) float64; handle_visible (n,) bool; visib_fract (n,) float64;
-    intrinsics (3, 3) float64; depth_unit_m float.
+    scales (n, 3) float64; handle_visible (n,) bool; visib_fract (n,) float64 (NaN: unknown,
+    null in the file); intrinsics (3, 3) float64; depth_unit_m float.
     """
 
     inst_ids: np.ndarray
@@ -163,7 +175,9 @@ def decode_depth(raw: np.ndarray, path: str | None = None) -> np.ndarray:
     if raw.ndim == 3 and raw.shape[2] in (3, 4):
         if raw.dtype != np.uint8:
             raise DatasetFormatError(path, f"3-channel depth must be uint8, got {raw.dtype}")
-        return (raw[..., 1].astype(np.uint16) << 8) | raw[..., 0].astype(np.uint16)
+        depth = (raw[..., 1].astype(np.uint16) << 8) | raw[..., 0].astype(np.uint16)
+        depth[depth == ENCODED_DEPTH_INVALID] = 0
+        return depth
     if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.integer):
         raise DatasetFormatError(path, f"expected a single-channel integer or 3-channel depth "
                                        f"image, got {raw.shape} {raw.dtype}")
@@ -250,7 +264,11 @@ def read_gt_json(path: str, instances: Sequence[NocsInstance] | None = None) -> 
         raise DatasetFormatError(path, "inst_ids / class_ids must be integers") from None
     RTs = as_matrix(d["RTs"], (n, 4, 4), path, "RTs")
     scales = as_matrix(d["scales"], (n, 3), path, "scales")
-    visib = as_matrix(d["visib_fract"], (n,), path, "visib_fract")
+    # null: unknown (ground truth converted from published files, which do not record it)
+    known = [v for v in d["visib_fract"] if v is not None]
+    visib = np.full(n, np.nan)
+    visib[[k for k, v in enumerate(d["visib_fract"]) if v is not None]] = \
+        as_matrix(known, (len(known),), path, "visib_fract")
     K = check_intrinsics(as_matrix(d["intrinsics"], (3, 3), path, "intrinsics"), path, "intrinsics")
     if not all(isinstance(v, bool) for v in d["handle_visible"]):
         raise DatasetFormatError(path, "handle_visible: expected a list of booleans")
@@ -264,11 +282,16 @@ def read_gt_json(path: str, instances: Sequence[NocsInstance] | None = None) -> 
                 handle_visible=np.asarray(d["handle_visible"], bool), visib_fract=visib,
                 intrinsics=K, depth_unit_m=float(unit))
     if instances is not None:
+        # the annotated meta.txt instances (class_id > 0) in meta order; converted ground truth
+        # may leave some out (not visible, too few depth pixels, a failed fit)
         annotated = [i for i in instances if i.class_id > 0]
-        if [i.inst_id for i in annotated] != inst_ids.tolist():
-            raise DatasetFormatError(path, f"inst_ids {inst_ids.tolist()} differ from the "
-                                           f"meta.txt instances with class_id > 0 "
+        order = {i.inst_id: k for k, i in enumerate(annotated)}
+        pos = [order.get(i, -1) for i in inst_ids.tolist()]
+        if min(pos, default=0) < 0 or pos != sorted(set(pos)):
+            raise DatasetFormatError(path, f"inst_ids {inst_ids.tolist()} are not meta.txt "
+                                           f"instances with class_id > 0 in meta order "
                                            f"{[i.inst_id for i in annotated]}")
+        annotated = [annotated[k] for k in pos]
         for inst, c, m in zip(annotated, class_ids.tolist(), gt.model_names, strict=True):
             if inst.class_id != c or inst.model_name != m:
                 raise DatasetFormatError(path, f"instance {inst.inst_id}: class/model ({c}, {m!r})"
@@ -285,10 +308,36 @@ def default_intrinsics(source: str) -> np.ndarray:
 
 def _source_of(prefix: str) -> str | None:
     parts = os.path.normpath(os.path.abspath(prefix)).split(os.sep)
-    return parts[-4] if len(parts) >= 4 and parts[-4] in ("real", "camera") else None
+    if len(parts) < 4:
+        return None
+    return next((src for src, names in SOURCE_FOLDERS.items() if parts[-4] in names), None)
 
 
-def read_frame(prefix, intrinsics=None, source: str | None = None) -> NocsFrame:
+def subset_dir(root, subset: str) -> str:
+    """The folder of ``subset`` ("real/train", ...) under ``root`` in whichever spelling exists
+    (``real/`` or ``Real/``, ``camera/`` or ``CAMERA/``); DatasetFormatError when none does."""
+    check_choice("subset", subset, NOCS_SUBSETS)
+    source, split = subset.split("/")
+    tried = [os.path.join(os.fspath(root), name, split) for name in SOURCE_FOLDERS[source]]
+    for path in tried:
+        if os.path.isdir(path):
+            return path
+    raise DatasetFormatError(tried[0], f"subset folder not found (also tried {tried[1:]})")
+
+
+def composed_depth_path(root, subset: str, prefix: str) -> str | None:
+    """``root/camera_full_depths/<split>/<scene>/<frame>_composed.png`` of a CAMERA frame
+    ``prefix`` when that file exists, else None (also for real subsets)."""
+    source, split = subset.split("/")
+    if source != "camera":
+        return None
+    scene, frame = os.path.basename(os.path.dirname(prefix)), os.path.basename(prefix)
+    path = os.path.join(os.fspath(root), COMPOSED_DEPTH_DIR, split, scene, frame + "_composed.png")
+    return path if os.path.isfile(path) else None
+
+
+def read_frame(prefix, intrinsics=None, source: str | None = None,
+               depth_path: str | None = None) -> NocsFrame:
     """Read the frame ``<prefix>_{color,depth,mask,coord}.png``, ``_meta.txt`` (and ``_gt.json``).
 
     Args:
@@ -296,6 +345,8 @@ def read_frame(prefix, intrinsics=None, source: str | None = None) -> NocsFrame:
         intrinsics: (3, 3) to use; default: ``_gt.json``'s, else the published intrinsics of
             ``source`` ("real" / "camera"; default: the ``real`` / ``camera`` folder the frame
             lies in).
+        depth_path: the depth png to read instead of ``<prefix>_depth.png`` (the composed
+            CAMERA depth).
     """
     prefix = os.fspath(prefix)
     instances = read_meta(prefix + "_meta.txt")
@@ -308,7 +359,7 @@ def read_frame(prefix, intrinsics=None, source: str | None = None) -> NocsFrame:
                                              f"{color.dtype}")
     color = np.ascontiguousarray(color[..., :3])
     hw = color.shape[:2]
-    depth_path = prefix + "_depth.png"
+    depth_path = os.fspath(depth_path) if depth_path is not None else prefix + "_depth.png"
     depth = decode_depth(_read_image(depth_path, "depth"), depth_path)
     mask_path = prefix + "_mask.png"
     mask = _read_image(mask_path, "mask")
@@ -393,17 +444,18 @@ def instance_points(frame: NocsFrame, inst_id: int, n_points: int | None = None,
 class FrameSequence(Sequence):
     """The frames of one scene in frame order, read lazily (``len``, indexing, iteration)."""
 
-    def __init__(self, prefixes: list, source: str | None = None):
+    def __init__(self, prefixes: list, source: str | None = None, depths: list | None = None):
         self.prefixes = list(prefixes)
         self.source = source
+        self.depths = list(depths) if depths is not None else [None] * len(self.prefixes)
 
     def __len__(self) -> int:
         return len(self.prefixes)
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            return FrameSequence(self.prefixes[i], self.source)
-        return read_frame(self.prefixes[i], source=self.source)
+            return FrameSequence(self.prefixes[i], self.source, self.depths[i])
+        return read_frame(self.prefixes[i], source=self.source, depth_path=self.depths[i])
 
 
 def _scene_key(name: str):
@@ -415,12 +467,13 @@ class NocsDataset:
     """The frames of one subset of a NOCS root (published or ours).
 
     Args:
-        root: dataset root (holds ``real/``, ``camera/``, ...).
+        root: dataset root (holds ``real/`` or ``Real/``, ``camera/`` or ``CAMERA/``, ...).
         subset: ``"real/train"``, ``"real/test"``, ``"camera/train"`` or ``"camera/val"``.
         scenes: keep only these scene folder names (default: all).
 
     ``ds[i]`` reads frame i as a :class:`NocsFrame` (scenes in numeric order, frames in id order);
-    the intrinsics are the subset's published ones unless a frame's ``_gt.json`` gives others.
+    the intrinsics are the subset's published ones unless a frame's ``_gt.json`` gives others;
+    CAMERA frames read the composed depth where it exists (:func:`composed_depth_path`).
     """
 
     def __init__(self, root, subset: str = "real/test", scenes=None):
@@ -428,9 +481,7 @@ class NocsDataset:
         self.root = os.fspath(root)
         self.subset = subset
         self.source = subset.split("/")[0]
-        self.dir = os.path.join(self.root, *subset.split("/"))
-        if not os.path.isdir(self.dir):
-            raise DatasetFormatError(self.dir, "subset folder not found")
+        self.dir = subset_dir(self.root, subset)
         pattern = re.compile(r"^scene_\d+$" if self.source == "real" else r"^\d{5}$")
         found = sorted((d for d in os.listdir(self.dir)
                         if pattern.match(d) and os.path.isdir(os.path.join(self.dir, d))),
@@ -450,12 +501,13 @@ class NocsDataset:
         if not self._scenes:
             raise DatasetFormatError(self.dir, "no frames (<scene>/<4 digits>_color.png) found")
         self.index = [p for s in self._scenes.values() for p in s]
+        self._depth = {p: composed_depth_path(self.root, subset, p) for p in self.index}
 
     def __len__(self) -> int:
         return len(self.index)
 
     def __getitem__(self, i: int) -> NocsFrame:
-        return read_frame(self.index[i], source=self.source)
+        return read_frame(self.index[i], source=self.source, depth_path=self._depth[self.index[i]])
 
     def __iter__(self):
         for i in range(len(self)):
@@ -469,7 +521,8 @@ class NocsDataset:
         """The frames of ``scene`` in frame order (for tracking)."""
         if scene not in self._scenes:
             raise KeyError(f"scene: {scene!r} not in {self.dir} (scenes {self.scenes()})")
-        return FrameSequence(self._scenes[scene], self.source)
+        return FrameSequence(self._scenes[scene], self.source,
+                             [self._depth[p] for p in self._scenes[scene]])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -492,17 +545,7 @@ def load_published_gts(root, split: str = "real_test", allow_pickle: bool = Fals
     paths = sorted(glob.glob(os.path.join(glob.escape(folder), "results_*.pkl")))
     if not paths:
         raise DatasetFormatError(folder, "no results_*.pkl files found")
-    out = []
-    for path in paths:
-        try:
-            with open(path, "rb") as fh:
-                d = pickle.load(fh)  # noqa: S301 - opt-in above
-        except Exception as exc:  # unpickling raises anything
-            raise DatasetFormatError(path, f"cannot unpickle: {exc}") from exc
-        if not isinstance(d, dict):
-            raise DatasetFormatError(path, f"expected a dict, got {type(d).__name__}")
-        out.append(d)
-    return out
+    return [load_pickle(path, allow_pickle=True) for path in paths]
 
 
 def umeyama_similarity(src, dst):

@@ -1,4 +1,5 @@
-"""Synthetic RGB-D frames of the procedural objects, written in the BOP (LineMOD) layout.
+"""Synthetic RGB-D frames of the procedural objects (or of a user's own BOP models), written in
+the BOP (LineMOD) layout.
 
 One scene folder per object (as in BOP ``lm``): scene ``obj_id`` of a split holds the frames
 annotated with that object; other library objects and random boxes/cylinders appear as
@@ -31,6 +32,7 @@ from ssconv_jax.data.synth.meshes import (
 from ssconv_jax.data.synth.poses import random_rotation, sample_pose
 from ssconv_jax.data.synth.scene_parts import check_same_camera, lerp_weights, random_primitive, save_png
 from ssconv_jax.data.synth.seeding import SPLIT_CODE, SPLITS
+from ssconv_jax.data.synth.user_models import load_user_models, write_user_models
 
 
 @dataclass(frozen=True)
@@ -137,9 +139,12 @@ def render_frame(
     rng: np.random.Generator,
     config: SynthConfig = SynthConfig(),
     backend: str = "auto",
+    model=None,
 ) -> SynthFrame:
-    """Render one frame annotated with object ``obj_id`` (see :class:`SynthFrame`)."""
-    model = get_object(obj_id)
+    """Render one frame annotated with object ``obj_id`` (see :class:`SynthFrame`): the library
+    object, or ``model`` (an :class:`~ssconv_jax.data.synth.meshes.ObjectModel`, e.g. a user's
+    mesh) when given; library objects and primitives are the clutter either way."""
+    model = get_object(obj_id) if model is None else model
     geom = rd.Geometry.from_object(model)
     radius = _radius(geom)
     R, t = sample_pose(rng, camera.K, camera.width, camera.height, radius,
@@ -223,14 +228,14 @@ def write_frame(scene_dir: str, im_id: int, frame: SynthFrame, camera: rd.Camera
 
 
 def _scene_job(args) -> dict:
-    out_dir, split, obj_id, im_ids, camera, seed, config, backend = args
+    out_dir, split, obj_id, im_ids, camera, seed, config, backend, model = args
     scene_dir = os.path.join(out_dir, split, f"{obj_id:06d}")
     cams, gts, infos = {}, {}, {}
     pending = []
     with ThreadPoolExecutor(max_workers=2) as pool:  # PNG encoding overlaps rendering
         for im_id in im_ids:
             frame = render_frame(obj_id, camera, frame_rng(seed, split, obj_id, im_id), config,
-                                 backend)
+                                 backend, model)
             key = str(im_id)
             cams[key], gts[key], infos[key], futures = write_frame(scene_dir, im_id, frame,
                                                                    camera, pool)
@@ -255,6 +260,7 @@ def generate_bop_dataset(
     backend: str = "auto",
     workers: int = 1,
     progress: bool = True,
+    models_dir: str | os.PathLike | None = None,
 ) -> dict:
     """Render and write a synthetic dataset in the BOP layout.
 
@@ -264,12 +270,17 @@ def generate_bop_dataset(
             other objects' entries; an object id that already stands for another model, or a
             ``camera.json`` of another camera, is refused before anything is written.
         n_train, n_test: frames **per object** in the ``train`` and ``test`` splits.
-        objects: object ids of :mod:`ssconv_jax.data.synth.meshes` (default: all).
+        objects: object ids of :mod:`ssconv_jax.data.synth.meshes` (default: all), or with
+            ``models_dir`` of its models (default: all of its models_info.json).
         seed: dataset seed; the same seed gives byte-identical annotations and images.
         image_size: (width, height); LineMOD intrinsics are scaled to it unless ``camera`` given.
         config: frame content (clutter, degradations, pose ranges), default :class:`SynthConfig`.
         depth_scale: mm per depth unit (LineMOD: 1.0).
         workers: processes rendering scenes in parallel (results do not depend on it).
+        models_dir: a BOP ``models/`` folder of the user's own objects (models_info.json and
+            obj_XXXXXX.ply in mm: :mod:`ssconv_jax.data.synth.user_models`) to render instead of
+            the library; its PLY files and entries (symmetries included) are copied into the
+            dataset's ``models/``.
 
     Returns:
         A summary dict: root, objects, frames per split, seconds, frames_per_second.
@@ -277,8 +288,14 @@ def generate_bop_dataset(
 
     if n_train < 0 or n_test < 0:
         raise ValueError(f"n_train/n_test: must be >= 0, got {n_train}, {n_test}")
-    obj_ids = SYNTH_OBJECT_IDS if objects is None else tuple(int(o) for o in objects)
-    models = object_library(obj_ids)  # validates the ids
+    user = None
+    if models_dir is not None:
+        user = load_user_models(models_dir, objects)  # validates the ids and every file
+        models = user.models
+        obj_ids = tuple(models)
+    else:
+        obj_ids = SYNTH_OBJECT_IDS if objects is None else tuple(int(o) for o in objects)
+        models = object_library(obj_ids)  # validates the ids
     config = SynthConfig() if config is None else config
     if camera is None:
         camera = rd.Camera.linemod(int(image_size[0]), int(image_size[1]), depth_scale)
@@ -289,7 +306,11 @@ def generate_bop_dataset(
                    "depth_scale": camera.depth_scale, "fx": float(camera.K[0, 0]),
                    "fy": float(camera.K[1, 1]), "height": camera.height, "width": camera.width}
     check_same_camera(os.path.join(out_dir, "camera.json"), camera_json)
-    write_models(os.path.join(out_dir, "models"), models)  # merged with the models already there
+    # merged with the models already there
+    if user is not None:
+        write_user_models(os.path.join(out_dir, "models"), user)
+    else:
+        write_models(os.path.join(out_dir, "models"), models)
     write_json(os.path.join(out_dir, "camera.json"), camera_json, indent=1)
 
     counts = {"train": int(n_train), "test": int(n_test)}
@@ -304,7 +325,9 @@ def generate_bop_dataset(
                 os.makedirs(os.path.join(scene_dir, sub), exist_ok=True)
             for start in range(0, counts[split], chunk):
                 ids = list(range(start, min(start + chunk, counts[split])))
-                jobs.append((out_dir, split, obj_id, ids, camera, seed, config, backend))
+                # library objects are rebuilt (cached) in the worker; a user's mesh travels along
+                jobs.append((out_dir, split, obj_id, ids, camera, seed, config, backend,
+                             None if user is None else models[obj_id]))
 
     scenes: dict = {}
     total = sum(len(j[3]) for j in jobs)

@@ -133,8 +133,18 @@ def test_min_visib_fract_skips_and_counts(tmp_path):
 
 def test_symmetric_ids_table_models_info_and_explicit(tmp_path):
     assert BOP_SYMMETRIC_IDS["lm"] == (3, 7, 10, 11) and BOP_SYMMETRIC_IDS["lmo"] == (10, 11)
-    lmo = BopDataset(write_bop_fixture(tmp_path / "lmo"), "test")
-    # lmo: bop_toolkit's list wins over models_info.json (which marks object 2 symmetric)
+    # a folder named lmo holding other models than LineMOD's keeps its models_info symmetries
+    other = BopDataset(write_bop_fixture(tmp_path / "other" / "lmo"), "test")
+    assert other.symmetry_source == "models_info" and other.model(2).symmetric
+    # LineMOD's own models (their diameters): bop_toolkit's list wins over models_info.json
+    # (which marks object 2 symmetric)
+    root = write_bop_fixture(tmp_path / "lmo")
+    path = os.path.join(root, "models", "models_info.json")
+    info = json.load(open(path))
+    info["1"]["diameter"], info["2"]["diameter"] = 102.10, 247.51  # ape, benchvise
+    with open(path, "w") as fh:
+        json.dump(info, fh)
+    lmo = BopDataset(root, "test")
     assert lmo.symmetry_source == "bop_toolkit" and not lmo.model(2).symmetric
     mine = BopDataset(write_bop_fixture(tmp_path / "mine"), "test")  # unknown name: models_info
     assert mine.symmetry_source == "models_info" and mine.model(2).symmetric

@@ -10,7 +10,9 @@ Measured side by side (medians over repeats, after a warm-up call that compiles)
 (a) ours, submanifold, rulebook cached: every dataflow, on the stacked batch (B, capacity) and
     on the flat batch (all objects in one SparseTensor, batch index folded into the x key with
     one empty slab between objects);
-(b) ours including the rulebook build (and the rulebook build alone);
+(b) ours including the rulebook build (and the rulebook build alone); ``default``: what a user
+    writes first, ``sparse_conv(st, K)`` with no tuning (default rulebook and dataflow), on the
+    flat and on the stacked batch;
 (c) ST-Conv: the same kernel as ``lax.conv_general_dilated`` on the dense 64^3 grid, timed at a
     small batch and scaled linearly to the full batch;
 (d) e3nn-jax's experimental ``voxel_convolution.ConvolutionFlax`` (same irreps, lmax 3
@@ -315,6 +317,15 @@ def run_layer(mults, objs, args, rng, res) -> dict:
         out["ours"][f"{layout}/with_rulebook"] = t2
         log(f"  ours {layout:7s} rulebook build {t['median_s'] * 1e3:8.1f} ms; conv incl. rulebook "
             f"({best_df}) {t2['median_s'] * 1e3:8.1f} ms")
+    # the untuned default, rulebook included: sparse_conv(st, K) as a user first writes it
+    g = jax.jit(lambda s, k: ss.sparse_conv(s, k).features)
+    for layout, st in (("flat", st_f), ("stacked", st_b)):
+        t = bench(g, st, K, repeats=reps)
+        out["ours"][f"{layout}/default"] = t
+        log(f"  ours {layout:7s} sparse_conv(st, K) default, incl. rulebook {t['median_s'] * 1e3:8.1f} ms")
+    y = np.asarray(g(st_b, K))
+    out["default_equals_reference"] = bool(np.array_equal(
+        np.concatenate([y[b, : len(c)] for b, c in enumerate(objs)]), ref))
     # (c) dense ST-Conv and (d) e3nn at a small batch, scaled linearly
     nb = args.dense_batch
     dense = stacked(objs[:nb], feats[:nb], args.grid, irreps).to_dense()
@@ -423,6 +434,8 @@ def summarise(res) -> list[str]:
            f"{'spc rb':>7s} {'xST':>6s} {'xe3nn':>6s} {'/spc':>5s} {'rb/spc':>6s} {'tight rb/spc':>12s}")
     lines.append(hdr)
     summary = []
+    defaults = [f"{'ch':>5s} {'flat default':>12s} {'stacked default':>14s} {'spconv uncached':>14s} "
+                f"{'flat/spc':>10s} {'stacked/spc':>13s} {'stacked/flat':>15s}"]
     for L in res["layers"]:
         ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
         bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
@@ -436,7 +449,17 @@ def summarise(res) -> list[str]:
         sp = L.get("spconv", {}).get("cached", {}).get("median_s", float("nan"))
         sprb = L.get("spconv", {}).get("rulebook_median_s", float("nan"))
         gf = L["flops"] / t / 1e9
-        row = {"channels": L["channels"], "best": bk, "ours_s": t, "gflops": gf, "pct_matmul": gf / mm,
+        d_flat = L["ours"]["flat/default"]["median_s"]
+        d_stk = L["ours"]["stacked/default"]["median_s"]
+        sp_unc = L.get("spconv", {}).get("uncached", {}).get("median_s", float("nan"))
+        defaults.append(f"{L['channels']:5d} {d_flat * 1e3:10.0f}ms {d_stk * 1e3:12.0f}ms "
+                        f"{sp_unc * 1e3:12.0f}ms {d_flat / sp_unc:10.2f} {d_stk / sp_unc:13.2f} "
+                        f"{d_stk / d_flat:15.2f}")
+        row = {"channels": L["channels"], "best": bk, "default_flat_s": d_flat,
+               "default_stacked_s": d_stk, "spconv_uncached_s": sp_unc,
+               "default_flat_over_spconv_uncached": d_flat / sp_unc,
+               "default_stacked_over_spconv_uncached": d_stk / sp_unc,
+               "default_stacked_over_flat": d_stk / d_flat, "ours_s": t, "gflops": gf, "pct_matmul": gf / mm,
                "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
                "spconv_s": sp, "spconv_rulebook_s": sprb, "x_st_conv": st / t, "x_e3nn": e3 / t,
                "ours_over_spconv": t / sp, "rulebook_over_spconv": rb / sprb,
@@ -451,6 +474,8 @@ def summarise(res) -> list[str]:
     lines.append("xST / xe3nn: how many times faster ours is; /spc: ours time over spconv's (cached); "
                  "rb/spc: our rulebook build (default full-length pair lists) over spconv's; "
                  "tight rb/spc: the same with the tight, compacted lists of 'ours best'")
+    lines += ["", "untuned default sparse_conv(st, K), rulebook included, vs spconv uncached "
+              "(its rulebook included):", *defaults]
     return lines
 
 

@@ -6,6 +6,7 @@
 ``rulebook``       submanifold, dilating and pooling rulebooks (pair lists per kernel offset)
 ``basis``          steerable kernel basis: spherical harmonics x Gaussian shells x Clebsch-Gordan
 ``conv``           sparse convolution by gather -> matmul -> scatter (dataflows)
+``pair_conv``      the default dataflow: chunked per-offset GEMMs up to the measured pair counts
 ``norm``           equivariant field statistics and normalisation
 ``gate``           gated nonlinearity
 ``pool``           average pooling over a pooling rulebook

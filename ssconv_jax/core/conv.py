@@ -3,8 +3,10 @@
 Dataflows (same result; pick with ``dataflow=``):
 
 - ``"gather_scatter"`` (default): per offset, gather the compacted input rows, one GEMM with
-  that offset's (C_in, C_out) slice, one sorted scatter-add into the output rows. Submanifold
-  rulebooks do the centre offset as a plain matmul (no gather, no scatter).
+  that offset's (C_in, C_out) slice, one sorted scatter-add into the output rows, in chunks up
+  to the offset's measured pair count (``pair_conv.py``: padding costs at most one chunk; a
+  stacked batch is folded into the rows). Submanifold rulebooks do the centre offset as a plain
+  matmul (no gather, no scatter).
 - ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
   single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
@@ -24,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from ssconv_jax.core.checks import as_irreps
+from ssconv_jax.core.pair_conv import pair_conv, pair_conv_batched
 from ssconv_jax.core.rulebook import Rulebook, conv_rulebook
 from ssconv_jax.core.sparse import SparseTensor
 
@@ -105,9 +108,17 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
     """
     if dataflow == AUTO_DATAFLOW:
         dataflow = "table" if rulebook.submanifold else "gather_scatter"
-    if features.ndim == 3:  # stacked batch, shared kernel
+    if features.ndim > 3:  # several batch axes: vmap down to one
+        return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
+    if features.ndim == 3:  # stacked batch, shared kernel: fold the batch into the rows
         if dataflow == "table":
             return _table_batched(features, rulebook, kernel)
+        if dataflow == "gather_scatter":
+            features, kernel = _check(features, rulebook, kernel)
+            out = pair_conv_batched(features, kernel, rulebook.in_idx, rulebook.out_idx,
+                                    rulebook.counts, submanifold=rulebook.submanifold,
+                                    cap_out=rulebook.out_capacity)
+            return jnp.where(rulebook.out_mask[..., None], out, 0)
         return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
     W = rulebook.num_offsets
     c_out = kernel.shape[-1]
@@ -116,20 +127,8 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
     cap_out = rulebook.out_capacity
     centre = W // 2 if rulebook.submanifold else None
     if dataflow == "gather_scatter":
-        # lax.scan over offsets: one compiled body instead of W unrolled gathers / scatters
-        # (compile time stays flat in W; s = 5 would otherwise unroll 125 of each).
-        offsets = [o for o in range(W) if o != centre]
-        sel = jnp.asarray(offsets, jnp.int32)
-        out = features @ kernel[centre] if centre is not None else jnp.zeros((cap_out, c_out), dtype)
-
-        def step(acc, xs):
-            in_idx, out_idx, k = xs
-            y = _gather(features, in_idx) @ k
-            return acc.at[out_idx].add(y, mode="drop", indices_are_sorted=True), None
-
-        if offsets:
-            xs = (rulebook.in_idx[sel], rulebook.out_idx[sel], kernel[sel])
-            out, _ = jax.lax.scan(step, out, xs)
+        out = pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
+                        submanifold=rulebook.submanifold, cap_out=cap_out)
     elif dataflow == "segment_sum":
         g = _gather(features, rulebook.in_idx)  # (W, P, C_in)
         y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)

@@ -9,12 +9,15 @@ Every rule has the form  x_in = stride * x_out + d - pad  for window offsets d i
 Output sites are either the input sites (*submanifold*) or every site whose window reaches an
 active input (*reach*: dilating convolution, pooling). Coordinates are encoded as int32 keys
 (i * Y + j) * Z + k; input keys are sorted once and each (dx, dy) column of window offsets is
-found with one ``searchsorted`` (then a walk along z). No hash map, static shapes throughout, so
-rulebooks build under ``jit``/``vmap``.
+found with one ``searchsorted`` (then a walk along z), or, where the grid is small next to the
+rows (:func:`uses_dense_lookup`), looked up in a dense grid of row indices (one scatter, one
+gather: ~4x faster than the searches on object surfaces in 64^3). No hash map, static shapes
+throughout, so rulebooks build under ``jit``/``vmap``.
 
 The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pairs compacted to
-a static ``pair_capacity`` (padding rows point past the end and are dropped). Build it once per
-resolution level and pass it to every layer of that level.
+a static ``pair_capacity`` (valid pairs first; padding rows point past the end and are dropped),
+with the number of valid pairs per offset, which the "gather_scatter" dataflow uses as its trip
+count. Build it once per resolution level and pass it to every layer of that level.
 """
 
 from __future__ import annotations
@@ -36,8 +39,16 @@ __all__ = [
     "pool_rulebook",
     "build_rulebook",
     "tight_pair_capacity",
+    "uses_dense_lookup",
     "window_offsets",
 ]
+
+#: Dense neighbour lookup (a grid of row indices instead of sorted-key searches) is used when the
+#: grid has at most this many cells ...
+DENSE_LOOKUP_MAX_CELLS = 2**24  # 64 MiB of int32
+#: ... and at most this many cells per input row (filling the grid costs ~cells, the searches
+#: ~rows * log(rows) * window^2: sparse rows in a huge grid search instead).
+DENSE_LOOKUP_CELLS_PER_ROW = 256
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -53,9 +64,8 @@ class Rulebook:
         out_coords (cap_out, 3) int32, out_mask (cap_out,) bool: the output sites
         overflow   () bool             output sites or pairs exceeded their capacity
 
-    Pair lists are compacted (valid pairs first) when ``pair_capacity`` is below the output
-    capacity; at the default full length they are the table's columns (same work, no
-    compaction cost), padding interleaved. Either way valid output rows ascend per offset.
+    Pair lists are compacted: the ``counts[o]`` valid pairs first, valid output rows ascending
+    (the "gather_scatter" dataflow visits only the chunks that hold them).
     ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
     offset is the identity: convolutions do it as a plain matmul, and its pair list is left
     empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
@@ -155,27 +165,68 @@ def build_rulebook(
     static = (in_shape, int(window), int(stride), int(pad), bool(submanifold),
               None if out_capacity is None else int(out_capacity),
               None if pair_capacity is None else int(pair_capacity))
-    fn = _build
-    for _ in range(coords.ndim - 2):  # stacked batch axes
-        fn = jax.vmap(fn, in_axes=(0, 0) + (None,) * 7)
-    rb = fn(jnp.asarray(coords), jnp.asarray(mask), *static)
+    rb = _build(jnp.asarray(coords), jnp.asarray(mask), *static)
     raise_if_overflow(rb.overflow, "rulebook")
     return rb
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7, 8))
 def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacity, pair_capacity):
+    """The rulebook of one sample (coords (N, 3)) or of a stacked batch (leading axes)."""
+    def per_sample(f):
+        for _ in range(coords.ndim - 2):
+            f = jax.vmap(f)
+        return f
+
+    n_in = coords.shape[-2]
+    out_cap = n_in if submanifold or out_capacity is None else int(out_capacity)
+    pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
+    sites = functools.partial(_sites, in_shape=in_shape, window=window, stride=stride, pad=pad,
+                              submanifold=submanifold, out_cap=out_cap)
+    neighbors, in_keys, out_coords, out_mask, site_overflow = per_sample(sites)(coords, mask)
+    out_shape = in_shape if submanifold else tuple(_out_size(s, window, stride, pad) for s in in_shape)
+    n_w = window**3
+    counts = jnp.sum(neighbors < n_in, axis=-2, dtype=jnp.int32)  # (..., W)
+    compact = functools.partial(_compact, n_in=n_in, out_cap=out_cap, pcap=pcap)
+    if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
+        c = n_w // 2  # gets no pair list (and cannot overflow)
+        first = per_sample(functools.partial(compact, offsets=tuple(range(c))))(neighbors)
+
+        def mirrored(_):
+            # d and -d hold the same pairs with in / out swapped (offset W-1-o mirrors o); with
+            # rows in key order the swapped list's output rows ascend as well
+            return first[1][..., ::-1, :], first[0][..., ::-1, :]
+
+        def searched(_):
+            return per_sample(functools.partial(compact, offsets=tuple(range(c + 1, n_w))))(neighbors)
+
+        key_ordered = jnp.all(in_keys[..., 1:] >= in_keys[..., :-1])  # padding (EMPTY_KEY) last
+        second = jax.lax.cond(key_ordered, mirrored, searched, None)
+        empty = jnp.full(first[0].shape[:-2] + (1, pcap), n_in, jnp.int32)  # n_in == out_cap
+        in_idx = jnp.concatenate([first[0], empty, second[0]], axis=-2)
+        out_idx = jnp.concatenate([first[1], empty, second[1]], axis=-2)
+        listed = counts.at[..., c].set(0)
+    else:
+        in_idx, out_idx = per_sample(functools.partial(compact, offsets=tuple(range(n_w))))(neighbors)
+        listed = counts
+    overflow = site_overflow | jnp.any(listed > pcap, axis=-1)
+    return Rulebook(
+        neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
+        window, stride, pad, submanifold, n_in, in_shape, out_shape,
+    )
+
+
+def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap):
+    """One sample: (neighbour table (cap_out, W), input keys, output coords, output mask,
+    output-site overflow)."""
     n_in = coords.shape[0]
     coords = coords.astype(jnp.int32)
     offsets = jnp.asarray(window_offsets(window))  # (W, 3)
     if submanifold:
-        out_shape = in_shape
         out_coords, out_mask = coords, mask
-        out_cap = n_in
         site_overflow = jnp.asarray(False)
     else:
         out_shape = tuple(_out_size(s, window, stride, pad) for s in in_shape)
-        out_cap = n_in if out_capacity is None else int(out_capacity)
         # every output a window offset reaches from an active input: x_out = (x_in - d + pad) / s
         num = coords[None, :, :] - offsets[:, None, :] + pad  # (W, N, 3)
         exact = jnp.all(num % stride == 0, axis=-1)
@@ -189,36 +240,53 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
                                jnp.asarray(out_shape, jnp.int32))
     # neighbour table: for every output row and offset, the input row (or n_in for none)
     in_keys = encode_keys(coords, mask, in_shape)
-    order = jnp.argsort(in_keys).astype(jnp.int32)
-    sorted_keys = in_keys[order]
-    neighbors = _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad)
-    found = neighbors < n_in
-    # per-offset compaction (output rows stay ascending); one scatter of (in, out) row pairs
-    pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
-    found_t = found.T  # (W, cap_out)
-    n_w = found_t.shape[0]
-    counts = jnp.sum(found_t, axis=-1, dtype=jnp.int32)
-    if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
-        found_t = found_t.at[n_w // 2].set(False)  # gets no pair list (and cannot overflow)
-    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
-    if pcap == out_cap:
-        # lists as long as the table: compaction would only reorder them, so use the table's
-        # columns directly (padding entries interleaved, valid output rows still ascending)
-        in_idx = jnp.where(found_t, neighbors.T, n_in)
-        out_idx = jnp.where(found_t, rows, out_cap)
+    if uses_dense_lookup(in_shape, n_in):
+        neighbors = _lookup_dense(in_keys, out_coords, out_mask, in_shape, window, stride, pad)
     else:
-        slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
-        slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
-        w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
-        pairs = jnp.stack([neighbors.T, rows], axis=-1)  # (W, cap_out, 2)
-        buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
-        buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
-        in_idx, out_idx = buf[:, :pcap, 0], buf[:, :pcap, 1]
-    overflow = site_overflow | jnp.any(jnp.sum(found_t, axis=-1) > pcap)
-    return Rulebook(
-        neighbors, in_idx, out_idx, counts, out_coords, out_mask, overflow,
-        window, stride, pad, submanifold, n_in, in_shape, out_shape,
-    )
+        order = jnp.argsort(in_keys).astype(jnp.int32)
+        sorted_keys = in_keys[order]
+        neighbors = _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad)
+    return neighbors, in_keys, out_coords, out_mask, site_overflow
+
+
+def _compact(neighbors, *, offsets, n_in, out_cap, pcap):
+    """One sample: the pair lists (len(offsets), pcap) of these offsets, valid pairs first with
+    output rows ascending (one cumsum and one scatter of (in, out) row pairs); pairs beyond pcap
+    are dropped (the caller flags the overflow)."""
+    sel = neighbors[:, jnp.asarray(offsets, jnp.int32)].T  # (n_off, cap_out)
+    found_t = sel < n_in
+    n_w = found_t.shape[0]
+    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found_t.shape)
+    slot = jnp.cumsum(found_t, axis=-1, dtype=jnp.int32) - 1
+    slot = jnp.where(found_t & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
+    w_idx = jnp.broadcast_to(jnp.arange(n_w, dtype=jnp.int32)[:, None], found_t.shape)
+    pairs = jnp.stack([sel, rows], axis=-1)  # (n_off, cap_out, 2)
+    buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_w, pcap + 1, 2))
+    buf = buf.at[w_idx, slot].set(pairs, mode="promise_in_bounds")  # slot is in [0, pcap]
+    return buf[:, :pcap, 0], buf[:, :pcap, 1]
+
+
+def uses_dense_lookup(in_shape, n_in: int) -> bool:
+    """Whether rulebooks on a grid ``in_shape`` with ``n_in`` input rows (per sample) find
+    neighbours in a dense grid of row indices rather than by sorted-key searches (same result)."""
+    cells = int(np.prod(in_shape, dtype=np.int64))
+    return cells <= DENSE_LOOKUP_MAX_CELLS and cells <= DENSE_LOOKUP_CELLS_PER_ROW * max(n_in, 1)
+
+
+def _lookup_dense(in_keys, out_coords, out_mask, in_shape, window, stride, pad):
+    """The neighbour table of :func:`_lookup` from a dense (X * Y * Z,) grid of input rows.
+
+    Padding rows carry EMPTY_KEY (past the grid: dropped by the scatter); queries outside the
+    grid or from padding output rows read past the end (the fill value n_in, "none")."""
+    n_in = in_keys.shape[0]
+    X, Y, Z = in_shape
+    cells = X * Y * Z
+    grid = jnp.full((cells,), n_in, jnp.int32)
+    grid = grid.at[in_keys].set(jnp.arange(n_in, dtype=jnp.int32), mode="drop")
+    q = stride * out_coords[:, None, :] + jnp.asarray(window_offsets(window))[None] - pad
+    ok = out_mask[:, None] & _inside(q, in_shape)
+    qk = jnp.where(ok, (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2], cells)
+    return grid.at[qk].get(mode="fill", fill_value=n_in)
 
 
 def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad):

@@ -23,7 +23,21 @@ devices). Batches can reach the devices two ways (:func:`shard_batch`):
   ``local_batch = global_batch / process_count``), assembled with
   ``jax.make_array_from_process_local_data``.
 
-Only single-process meshes are tested here (CPU, 1 and 2 devices).
+Tested: single-process meshes of 1 and 2 (simulated CPU) devices, and 2 CPU processes joined by
+a localhost coordinator (tests/training/test_distributed.py) that train to exactly the parameters
+of one process with 2 devices.
+
+Launching on a cluster (the same program on every host, e.g. one process per GPU host)::
+
+    # on every host; process 0's address must be reachable from all of them
+    ssconv_jax.training.parallel.initialize_distributed("host0:1234", num_processes=4,
+                                                        process_id=RANK)
+    # ... then build the Trainer (TrainConfig(devices=None): the mesh spans every host's GPUs)
+
+On Slurm or Open MPI (``srun`` / ``mpirun``) the three arguments are read from the environment
+and can be omitted. Each process must compute the same global batch for a step (``batch_fn``
+pure in the step). Checkpointing (orbax) from several processes is not tested here: the test
+trains with ``out_dir=None``.
 """
 
 from __future__ import annotations
@@ -161,7 +175,8 @@ def shard_batch(batch: Any, mesh: Mesh, *, process_local: bool = False) -> Any:
 
 
 def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None, **kwargs) -> None:
+                           process_id: int | None = None, *, cpu_collectives: str | None = "gloo",
+                           **kwargs) -> None:
     """Join a multi-host run: ``jax.distributed.initialize`` (call first, in every process).
 
     On Slurm, Open MPI and Cloud TPU the arguments are detected from the environment and can be
@@ -170,6 +185,13 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
     ``kwargs`` go to ``jax.distributed.initialize`` (e.g. ``local_device_ids``). Afterwards
     ``jax.devices()`` lists every process's devices, ``make_mesh()`` spans all of them and the
     :class:`~ssconv_jax.training.loop.Trainer` shards each global batch over them.
+
+    ``cpu_collectives``: how CPU devices of different processes exchange data
+    (``jax_cpu_collectives_implementation``: "gloo", the default of recent jax, or "mpi"); without
+    one, a computation spanning CPU processes fails. It does not affect GPU or TPU devices.
+    None leaves the setting alone.
     """
+    if cpu_collectives is not None:
+        jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
     jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
                                process_id=process_id, **kwargs)

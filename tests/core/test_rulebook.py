@@ -109,3 +109,30 @@ def test_pool_3x3_stride2_matches_dense_and_large_grid_keys():
     with pytest.raises(ValueError, match="too large"):
         sj.conv_rulebook(sj.SparseTensor.from_coords(coords, np.ones((4, 1), np.float32), (2000,) * 3))
 
+
+
+def test_rows_out_of_key_order_and_the_searched_lookup(monkeypatch):
+    """Submanifold lists of -d are d's swapped when rows are in key order; shuffled rows take
+    the compaction of every offset instead. The dense-grid lookup and the sorted-key search give
+    the same table. Both checked against brute force."""
+    from ssconv_jax.core import rulebook as R
+
+    st, _ = random_sparse("1x0e", density=0.25, seed=5)
+    n = int(st.num_active)
+    perm = np.random.default_rng(0).permutation(n)
+    coords = np.asarray(st.coords)[:n][perm]
+    shuffled = sj.SparseTensor.from_coords(coords, np.asarray(st.features)[:n][perm],
+                                           st.spatial_shape, capacity=st.capacity)
+    for s in (st, shuffled):
+        rb = sj.conv_rulebook(s)
+        ref = _brute_pairs(s.coords, np.asarray(s.mask), s.coords, np.asarray(s.mask), 3, 1, 1)
+        table, lists = _rulebook_pairs(rb)  # also checks valid output rows ascend per offset
+        assert table == ref
+        assert lists == {k: v for k, v in ref.items() if k[1] != 13}
+    kw = dict(in_shape=shuffled.spatial_shape, window=3, stride=1, pad=1, submanifold=True,
+              out_cap=shuffled.capacity)
+    assert R.uses_dense_lookup(shuffled.spatial_shape, shuffled.capacity)
+    dense = R._sites(shuffled.coords, shuffled.mask, **kw)[0]
+    monkeypatch.setattr(R, "DENSE_LOOKUP_MAX_CELLS", 0)
+    assert not R.uses_dense_lookup(shuffled.spatial_shape, shuffled.capacity)
+    np.testing.assert_array_equal(R._sites(shuffled.coords, shuffled.mask, **kw)[0], dense)

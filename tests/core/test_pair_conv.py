@@ -1,0 +1,81 @@
+"""The chunked "gather_scatter" dataflow (core/pair_conv.py) against a full-length pass written
+here (bit-identical where the GEMMs have the same shapes; with many small chunks and a partial
+last one equal up to rounding), the folded stacked batch bit-identical to each sample, and its
+custom VJP against autodiff of the reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import FULL, random_sparse
+
+import ssconv_jax as sj
+from ssconv_jax.core import pair_conv as pc
+
+
+def _full_length_pass(features, rb, kernel):
+    """What the dataflow computed before chunking: the centre as a matmul (submanifold), then per
+    offset in raster order one GEMM over the offset's whole (static-length) pair list and one
+    scatter-add. GEMMs of the same shape as the chunked pass's when a list fits one chunk."""
+    cap_out = rb.out_capacity
+    W = rb.num_offsets
+    centre = W // 2 if rb.submanifold else None
+    out = features @ kernel[centre] if centre is not None else jnp.zeros((cap_out, kernel.shape[-1]))
+    for o in range(W):
+        if o != centre:
+            y = features.at[rb.in_idx[o]].get(mode="fill", fill_value=0) @ kernel[o]
+            out = out.at[rb.out_idx[o]].add(y, mode="drop")
+    return out
+
+
+def _case(mode, seed=0):
+    st, _ = random_sparse("3x0e", density=0.25, seed=seed)
+    rb = sj.conv_rulebook(st, 3, mode, FULL)
+    k = jax.random.normal(jax.random.key(seed), (27, 3, 4))
+    return st, rb, k
+
+
+@pytest.mark.parametrize("mode", ["submanifold", "dilating"])
+def test_chunked_pass_equals_full_length_pass(mode, monkeypatch):
+    st, rb, k = _case(mode)
+    assert int(np.max(np.asarray(rb.counts))) > 7  # several chunks per offset below
+    ref = _full_length_pass(st.features, rb, k)
+    y = pc.pair_conv(st.features, k, rb.in_idx, rb.out_idx, rb.counts,
+                     submanifold=rb.submanifold, cap_out=rb.out_capacity)
+    np.testing.assert_array_equal(y, ref)  # one chunk: the same GEMMs, the same bits
+    for chunk in (3, 7):  # many chunks and a partial last one: tiny GEMMs may round differently
+        monkeypatch.setattr(pc, "CHUNK_ROWS", chunk)
+        y = pc.pair_conv(st.features, k, rb.in_idx, rb.out_idx, rb.counts,
+                         submanifold=rb.submanifold, cap_out=rb.out_capacity)
+        np.testing.assert_allclose(y, ref, rtol=0, atol=1e-5)
+
+
+def test_folded_batch_is_bit_identical_to_each_sample():
+    cases = [_case("submanifold", seed) for seed in (1, 2, 3)]
+    feats = jnp.stack([st.features for st, _, _ in cases])
+    rbs = jax.tree.map(lambda *a: jnp.stack(a), *[rb for _, rb, _ in cases])
+    k = cases[0][2]
+    y = pc.pair_conv_batched(feats, k, rbs.in_idx, rbs.out_idx, rbs.counts, submanifold=True,
+                             cap_out=rbs.out_capacity)
+    for i, (st, rb, _) in enumerate(cases):
+        np.testing.assert_array_equal(y[i], _full_length_pass(st.features, rb, k))
+
+
+def test_custom_vjp_matches_autodiff_of_the_reference(monkeypatch):
+    monkeypatch.setattr(pc, "CHUNK_ROWS", 6)
+    st, rb, k = _case("dilating", seed=4)
+    w = jax.random.normal(jax.random.key(9), (rb.out_capacity, 4))
+
+    def loss(f, kk, conv):
+        return jnp.sum(jnp.sin(conv(f, kk)) * w)
+
+    def ours(f, kk):
+        return pc.pair_conv(f, kk, rb.in_idx, rb.out_idx, rb.counts, submanifold=False,
+                            cap_out=rb.out_capacity)
+
+    got = jax.grad(loss, argnums=(0, 1))(st.features, k, ours)
+    want = jax.grad(loss, argnums=(0, 1))(st.features, k,
+                                         lambda f, kk: _full_length_pass(f, rb, kk))
+    for a, b in zip(got, want, strict=True):
+        assert float(jnp.max(jnp.abs(b))) > 0.1  # a gradient that can be wrong
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

@@ -11,9 +11,11 @@ Dataflows (same result; pick with ``dataflow=``):
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
   single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
 
-- ``"auto"``: ``"table"`` on submanifold rulebooks (dense neighbourhoods) and
-  ``"gather_scatter"`` on dilating ones, whose many new sites have few inputs (measured 2-3x
-  faster there than the table, forward and backward; benchmarks/README.md, pipeline_profile).
+- ``"auto"``: per rulebook kind, the dataflow of :data:`AUTO_DATAFLOWS`: since the chunked
+  ``pair_conv`` (issue 16) ``"gather_scatter"`` for both. On the instance demo's network (batch
+  16 / 32 of 256-point clouds, forward + backward) it took 0.379 / 0.613 s per training step
+  against 0.412 / 0.742 s with ``"table"`` on the submanifold convs (the previous choice), same
+  loss; benchmarks/README.md.
 
 Measured choices live in ``benchmarks/conv_layer.py``.
 """
@@ -35,6 +37,8 @@ __all__ = ["DATAFLOWS", "apply_rulebook", "sparse_conv"]
 DATAFLOWS = ("gather_scatter", "segment_sum", "table")
 DEFAULT_DATAFLOW = "gather_scatter"
 AUTO_DATAFLOW = "auto"  # per rulebook: see the module docstring
+#: what "auto" runs, by rulebook kind (the one home of the choice)
+AUTO_DATAFLOWS = {"submanifold": "gather_scatter", "dilating": "gather_scatter"}
 
 
 def _gather(x, idx):
@@ -107,7 +111,7 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
     kernel[o] (raster order). Rows that are not output sites come out as zeros.
     """
     if dataflow == AUTO_DATAFLOW:
-        dataflow = "table" if rulebook.submanifold else "gather_scatter"
+        dataflow = AUTO_DATAFLOWS["submanifold" if rulebook.submanifold else "dilating"]
     if features.ndim > 3:  # several batch axes: vmap down to one
         return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
     if features.ndim == 3:  # stacked batch, shared kernel: fold the batch into the rows

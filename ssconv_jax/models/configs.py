@@ -62,8 +62,8 @@ class EncoderConfig(ConfigMixin):
         equivariant). bn_momentum: batch-norm running-statistics momentum (flax
         convention: 0.99 = the original's PyTorch 0.01, right for long runs; short runs need ~0.9,
         or the eval-mode statistics still carry their initial values).
-    dataflow: sparse-conv dataflow; "auto" = "table" on submanifold convs, "gather_scatter" on
-        dilating ones (measured in benchmarks/README.md).
+    dataflow: sparse-conv dataflow; "auto" = per rulebook kind the measured choice of
+        ``ssconv_jax.core.conv.AUTO_DATAFLOWS`` (today "gather_scatter" for both).
     """
 
     backbone: str | BackboneSpec = "plain12"

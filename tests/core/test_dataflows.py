@@ -19,7 +19,8 @@ def _st(seed=0, n=30, cap=40, grid=10, c=3):
                                     (grid,) * 3, capacity=cap)
 
 
-@pytest.mark.parametrize("mode, expect", [("submanifold", "table"), ("dilating", "gather_scatter")])
+@pytest.mark.parametrize("mode, expect", [("submanifold", "gather_scatter"),
+                                          ("dilating", "gather_scatter")])
 def test_auto_dataflow_per_rulebook(mode, expect):
     st = _st()
     rb = conv_rulebook(st, 3, mode, out_capacity=1000)

@@ -14,6 +14,7 @@ inside functions.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import traceback
 
@@ -29,7 +30,8 @@ from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
 from ssconv_jax.common.versions import package_version
 
-__all__ = ["ParseError", "build_parser", "main", "version_text"]
+__all__ = ["NO_CACHE_ENV", "ParseError", "build_parser", "compilation_cache_dir", "main",
+           "use_compilation_cache", "version_text"]
 
 PROG = "ssconv-jax"
 
@@ -98,6 +100,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: ``SSCONV_JAX_NO_CACHE=1`` turns the command's persistent compilation cache off
+NO_CACHE_ENV = "SSCONV_JAX_NO_CACHE"
+
+
+def compilation_cache_dir() -> str:
+    """Where the command keeps compiled XLA programs between runs (JAX's persistent
+    compilation cache): ``$XDG_CACHE_HOME/ssconv_jax/xla`` (default ``~/.cache/ssconv_jax/xla``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "ssconv_jax", "xla")
+
+
+def use_compilation_cache() -> None:
+    """Point JAX's persistent compilation cache at :func:`compilation_cache_dir`, so that a
+    second ``demo`` / ``train`` / ``evaluate`` of the same network skips its compilation (a
+    minute or more on a CPU). Left alone when ``JAX_COMPILATION_CACHE_DIR`` is set already,
+    when ``SSCONV_JAX_NO_CACHE`` is set, or when jax is imported already (in-process use: the
+    setting is read when jax is imported)."""
+    if os.environ.get(NO_CACHE_ENV) or "JAX_COMPILATION_CACHE_DIR" in os.environ or "jax" in sys.modules:
+        return
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = compilation_cache_dir()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``ssconv-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
 
@@ -106,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     Warnings are one line each too: ``ssconv-jax <command>: warning: <message>``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
+    use_compilation_cache()  # before parsing: checking --task imports the pipelines (and jax)
     debug = "--debug" in argv  # until parsing has succeeded
     prog = PROG
     try:

@@ -43,9 +43,9 @@ def run_predict_cmd(args: argparse.Namespace) -> int:
     if many and args.dataset is not None and args.frames is not None:
         raise UsageError("give --dataset (a BOP split) or --frames (a folder), not both")
     if args.checkpoint == DEMO_CHECKPOINT:  # the committed weights of the instance cpu demo
-        from ssconv_jax.pipelines.presets import INSTANCE_CPU_WEIGHTS
+        from ssconv_jax.pipelines.presets import instance_cpu_weights
 
-        args.checkpoint = str(INSTANCE_CPU_WEIGHTS)
+        args.checkpoint = str(instance_cpu_weights())
     spec = run_spec(args.checkpoint)
     if args.task is not None and args.task != spec.name:
         raise UsageError(f"--task {args.task}: --checkpoint {args.checkpoint} is a {spec.name!r} run")

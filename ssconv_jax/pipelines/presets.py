@@ -8,7 +8,13 @@ generate for it (:class:`BopDemoData` or :class:`NocsDemoData`).
                    a table), 256-point clouds on a 32^3 grid of 1 cm voxels, the MLP head (it
                    exploits the view prior and learns fastest in this budget: measured 48.8 %
                    mean ADD(-S) with the equivariant head against 73-78 % with the MLP; see the
-                   README), two stages with Feature-Steering refining the two finest levels.
+                   README), two stages with Feature-Steering refining the two finest levels;
+                   1400 steps of batch 16 halving the rate every 400 (the budget the 15 min allow
+                   on a quiet machine) with sensor noise on the training clouds (the defaults
+                   of :class:`~ssconv_jax.pipelines.sensor_noise.SensorNoise`): measured on the
+                   same data and seeds, 73.1 % (1000 steps, no noise) -> 76.2 % (noise) ->
+                   80.0 % (noise, 1300 steps halving every 400) -> 85.6 % (this preset, the
+                   gather_scatter dataflow); README for the fresh-clone runs.
 ``instance_gpu``   all 12 objects over the full view sphere, the paper's clouds (1024 points,
                    64^3 grid of 5 mm voxels), the equivariant head, all levels steered, 30k steps.
 ``category_cpu``   <= 15 min on 2 cores (data included): NOCS-style scenes, 256-point clouds on a
@@ -58,12 +64,14 @@ from ssconv_jax.pipelines.instance_run import InstanceRunConfig
 from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 from ssconv_jax.training.config import TrainConfig
 
-__all__ = ["INSTANCE_CPU_WEIGHTS", "BopDemoData", "NocsDemoData", "category_cpu", "category_gpu",
-           "instance_cpu", "instance_gpu", "tracking_cpu"]
+__all__ = ["BopDemoData", "NocsDemoData", "category_cpu", "category_gpu", "instance_cpu",
+           "instance_cpu_weights", "instance_gpu", "tracking_cpu"]
 
-#: the trained weights of :func:`instance_cpu`'s demo run (``ssconv-jax export`` of its best
-#: checkpoint), shipped with the package: ``ssconv-jax predict --checkpoint demo``
-INSTANCE_CPU_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "instance_cpu.msgpack"
+
+def instance_cpu_weights() -> Path:
+    """The trained weights of :func:`instance_cpu`'s demo run (``ssconv-jax export`` of its best
+    checkpoint), shipped with the package: ``ssconv-jax predict --checkpoint demo``."""
+    return Path(__file__).resolve().parents[1] / "weights" / "instance_cpu.msgpack"
 
 
 @dataclass(frozen=True)
@@ -138,7 +146,7 @@ def instance_cpu() -> DemoConfig:
         model=InstancePoseConfig(
             encoder=EncoderConfig(n_points=256, grid=32, voxel_size=0.01, bn_momentum=0.9),
             head=HeadConfig(kind="mlp"), steering=SteeringConfig(levels=(0, 1), n_iter=2)),
-        train=TrainConfig(steps=1000, batch_size=16, lr=0.01, decay_steps=300, log_every=25,
+        train=TrainConfig(steps=1400, batch_size=16, lr=0.01, decay_steps=400, log_every=25,
                           checkpoint_every=250, eval_every=250, out_dir=None),
         eval_samples=64)
     data = BopDemoData(objects, n_train=250, n_test=40, workers=2,

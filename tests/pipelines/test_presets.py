@@ -13,8 +13,8 @@ def test_instance_presets():
     assert (e.n_points, e.grid, e.voxel_size, m.head.kind, m.steering.levels, e.bn_momentum,
             m.steering.n_iter) == (256, 32, 0.01, "mlp", (0, 1), 0.9, 2)
     assert (t.steps, t.batch_size, t.lr, t.decay_steps, t.log_every, t.checkpoint_every,
-            t.eval_every) == (1000, 16, 0.01, 300, 25, 250, 250)
-    assert p.run.eval_samples == 64
+            t.eval_every) == (1400, 16, 0.01, 400, 25, 250, 250)
+    assert p.run.eval_samples == 64 and p.run.sensor_noise.active  # the defaults: on
     g = instance_gpu()
     assert g.data.objects is None and (g.data.n_train, g.data.n_test, g.data.workers) == (1000, 100, 8)
     assert (g.run.model.encoder.n_points, g.run.model.head.kind, g.run.train.steps, g.run.eval_samples) == (

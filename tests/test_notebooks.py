@@ -32,10 +32,10 @@ def test_committed_notebooks_have_no_outputs_and_match_the_generator():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-# the two core notebooks' code is what tests/core and tests/nn test directly: they run with
-# --runslow, which keeps the default run under 5 minutes; the pose notebook runs by default
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) for n in NOTEBOOKS[:2]]
-                         + NOTEBOOKS[2:])
+# the notebooks run with --runslow (the pose notebook ~36 s, the two core notebooks, whose code
+# tests/core and tests/nn test directly, ~25 s each), which keeps the default run under 5 minutes;
+# test_committed_notebooks_have_no_outputs_and_match_the_generator runs by default
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) for n in NOTEBOOKS])
 def test_notebook_runs_top_to_bottom(name, tmp_path):
     from nbclient import NotebookClient
 

@@ -106,9 +106,9 @@ NO_CACHE_ENV = "SSCONV_JAX_NO_CACHE"
 
 def compilation_cache_dir() -> str:
     """Where the command keeps compiled XLA programs between runs (JAX's persistent
-    compilation cache): ``$XDG_CACHE_HOME/ssconv_jax/xla`` (default ``~/.cache/ssconv_jax/xla``)."""
+    compilation cache): ``$XDG_CACHE_HOME/ssconv-jax/xla`` (default ``~/.cache/ssconv-jax/xla``)."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "ssconv_jax", "xla")
+    return os.path.join(base, "ssconv-jax", "xla")
 
 
 def use_compilation_cache() -> None:

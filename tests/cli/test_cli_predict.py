@@ -133,6 +133,7 @@ def test_predict_over_a_frames_folder_equals_the_split(run, cli_dataset, tmp_pat
         "000000_000000.png", "000000_000001.png", "000000_000007.png"]
 
 
+@pytest.mark.slow  # ~8 s: one more compilation of the exported network
 def test_export_round_trip_gives_the_same_poses(run, split_run, cli_dataset, tmp_path, capsys):
     exported = tmp_path / "tiny.msgpack"
     assert main(["export", str(run), str(exported), "--which", "latest"]) == 0

@@ -32,6 +32,6 @@ def test_the_cache_folder_and_when_it_is_left_alone(tmp_path):
                          timeout=120)
     assert res.returncode == 0, res.stderr
     default, off, given, jax_imported = res.stdout.split()
-    assert default == os.path.join(str(tmp_path), "ssconv_jax", "xla")
+    assert default == os.path.join(str(tmp_path), "ssconv-jax", "xla")
     assert off == "<unset>" and given == "/elsewhere"
     assert jax_imported == "<unset>"  # in-process use after importing jax: not pretended

@@ -45,6 +45,7 @@ def test_equivariant_head_whole_network_is_exactly_equivariant():
     assert np.abs(np.asarray(base["R"]) - np.asarray(base["R1"])).max() > 1e-4
 
 
+@pytest.mark.slow  # ~20 s: the control (the check can fail); the demo prints the MLP's deviation
 def test_mlp_head_is_not_equivariant():
     errs, _ = _pose_equivariance("mlp", ROTS[1:])
     assert errs.max() > 1e-2, errs  # the original's heads: a large, reported deviation

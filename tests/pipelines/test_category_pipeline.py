@@ -138,6 +138,7 @@ TINY_SETS = [f"model.encoder.backbone={TINY}", "model.encoder.n_points=64", "mod
              "train.log_every=1"]
 
 
+@pytest.mark.slow  # ~20 s; the tracking metrics, crops and predict are tested without training
 def test_tracking_train_and_evaluate(nocs_root, tmp_path):
     run = tmp_path / "trk"
     spec = get_task("tracking")

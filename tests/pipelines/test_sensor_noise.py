@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from ssconv_jax.common.config import ConfigError
-from ssconv_jax.pipelines.sensor_noise import SensorNoise, sensor_noise
+from ssconv_jax.pipelines.sensor_noise import SensorNoise
+from ssconv_jax.pipelines.sensor_noise import sensor_noise as _sensor_noise
+
+# jitted as in training (one compilation per case instead of op-by-op dispatch)
+sensor_noise = jax.jit(_sensor_noise, static_argnums=2)
 
 
 def _batch(b=8, n=256, seed=0):
@@ -20,7 +24,7 @@ def _batch(b=8, n=256, seed=0):
 
 def test_off_returns_the_batch_unchanged():
     b = _batch()
-    assert sensor_noise(b, jax.random.PRNGKey(0), SensorNoise.off()) is b
+    assert _sensor_noise(b, jax.random.PRNGKey(0), SensorNoise.off()) is b
 
 
 def test_depth_noise_moves_points_along_their_rays():

@@ -83,6 +83,7 @@ def test_a_nan_point_is_dropped_and_counted():
         np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), atol=2e-5, err_msg=k)
 
 
+@pytest.mark.slow  # ~26 s: compiles a third network (equivariant stage 1 + MLP stage 2)
 def test_stage_heads_are_selectable_and_the_mixed_network_is_equivariant():
     """Equivariant stage 1 + MLP stage 2: stage 2 sees steered (invariant) inputs, so the whole
     network stays exactly equivariant under the grid rotations."""

@@ -45,9 +45,11 @@ def _config(two_stage: bool):
 
 # the two-stage step compiles ~4x longer (Feature-Steering): --runslow
 STAGES = [False, pytest.param(True, marks=pytest.mark.slow)]
+# the train step's count (~24 s of compiling): --runslow too; test_loop.py checks one compile
+TRAIN_STAGES = [pytest.param(False, marks=pytest.mark.slow), pytest.param(True, marks=pytest.mark.slow)]
 
 
-@pytest.mark.parametrize("two_stage", STAGES)
+@pytest.mark.parametrize("two_stage", TRAIN_STAGES)
 def test_train_step_compiles_once_per_bucket(two_stage):
     net = InstancePoseNet(_config(two_stage))
     trainer = Trainer(instance_task(net, vote_weight=1.0),

@@ -1,7 +1,8 @@
 """From the command line, on data our generator did not write: ``ssconv-jax train`` + ``evaluate``
 on DenseFusion's Linemod_preprocessed layout (tests/foreign_densefusion.py) with the segnet test
 masks and their lost detections, and on a BOP training set that ``ssconv-jax synth --models``
-rendered from meshes made here with trimesh. Both train a tiny network: slow."""
+rendered from meshes made here with trimesh, and on a BOP train_pbr-style split (jpg colour).
+All train a tiny network: slow."""
 
 import json
 
@@ -75,3 +76,27 @@ def test_synth_models_train_evaluate(tmp_path, capsys):
     assert {r["obj_id"]: r["metric"] for r in res["rows"]} == {4: "ADD", 7: "ADD-S", 12: "ADD-S"}
     for o in (4, 7, 12):
         assert f"| obj_{o:06d} |" in out
+
+
+def test_bop_train_pbr_jpg_train_evaluate(tmp_path, capsys):
+    """A BOP ``train_pbr``-style split (colour as .jpg, as bop_toolkit's rule says for every pbr
+    split) written without ssconv_jax: train on it and evaluate on it from the command line."""
+    import os
+    import shutil
+
+    from tests.data.conftest import write_bop_fixture
+    from tests.data.readers.test_bop_rules import convert_images
+
+    root = write_bop_fixture(tmp_path / "lmo")
+    shutil.move(os.path.join(root, "test"), os.path.join(root, "train_pbr"))
+    convert_images(root, "train_pbr", ".jpg")
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", str(root), "--out", str(run), "--quiet", *STEPS, *TINY_SETS,
+                 "--set", "train_split=train_pbr", "--set", "test_split=train_pbr"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(run), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    print(out)
+    res = results(run / "eval" / "lmo-train_pbr")
+    assert res["summary"]["n_samples"] == 4 and res["summary"]["n_lost"] == 0  # every annotation, read
+    assert (run / "eval" / "lmo-train_pbr" / "ssconvjax_lmo-train_pbr.csv").is_file()

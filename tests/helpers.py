@@ -47,3 +47,13 @@ def file_tree(root) -> dict:
             with open(p, "rb") as fh:
                 out[os.path.relpath(p, root)] = fh.read()
     return out
+
+
+def small_nocs_root(tmp_path_factory):
+    """A tiny synthetic NOCS dataset (2 training and 1 test video of 3 frames, 320 x 240, seed
+    0) in a fresh folder: the end-to-end category / tracking tests' data."""
+    from ssconv_jax.data.synth.nocs_scenes import generate_nocs_dataset
+
+    root = tmp_path_factory.mktemp("nocs")
+    generate_nocs_dataset(root, 2, 1, 3, seed=0, image_size=(320, 240), progress=False)
+    return root

@@ -22,6 +22,7 @@ from ssconv_jax.pipelines.category_run import CategoryRunConfig
 from ssconv_jax.pipelines.registry import get_task
 from ssconv_jax.pipelines.run_config import apply_overrides
 from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
+from tests.helpers import small_nocs_root
 
 TINY = "{name: tiny_l1, stages: [[[2, 2]], [[2, 2]]]}"
 TINY_SETS = [f"model.encoder.backbone={TINY}", "model.encoder.n_points=64", "model.head.kind=mlp",
@@ -61,11 +62,7 @@ def nocs_scene_to_frames(scene: Path, out: Path, masks: bool) -> dict:
 
 @pytest.fixture(scope="module")
 def nocs_root(tmp_path_factory):
-    from ssconv_jax.data.synth.nocs_scenes import generate_nocs_dataset
-
-    root = tmp_path_factory.mktemp("nocs")
-    generate_nocs_dataset(root, 2, 1, 3, seed=0, image_size=(320, 240), progress=False)
-    return root
+    return small_nocs_root(tmp_path_factory)
 
 
 def _srt(RT):

@@ -27,6 +27,7 @@ from ssconv_jax.pipelines.tracking_task import (
     closest_symmetric_rotation,
     tracking_example,
 )
+from tests.helpers import small_nocs_root
 
 # the pipelines are under test, not the network: the cheapest backbone (l <= 1, two levels)
 TINY = "{name: tiny_l1, stages: [[[2, 2]], [[2, 2]]]}"
@@ -116,11 +117,7 @@ def test_box_crop_is_the_enlarged_cube_about_the_longest_side():
 # ------------------------------------------------------------------ end to end (small data)
 @pytest.fixture(scope="module")
 def nocs_root(tmp_path_factory):
-    from ssconv_jax.data.synth.nocs_scenes import generate_nocs_dataset
-
-    root = tmp_path_factory.mktemp("nocs")
-    generate_nocs_dataset(root, 2, 1, 3, seed=0, image_size=(320, 240), progress=False)
-    return root
+    return small_nocs_root(tmp_path_factory)
 
 
 def test_category_samples_reconstruct_the_observed_points(nocs_root):

@@ -99,4 +99,5 @@ def test_bop_train_pbr_jpg_train_evaluate(tmp_path, capsys):
     print(out)
     res = results(run / "eval" / "lmo-train_pbr")
     assert res["summary"]["n_samples"] == 4 and res["summary"]["n_lost"] == 0  # every annotation, read
-    assert (run / "eval" / "lmo-train_pbr" / "ssconvjax_lmo-train_pbr.csv").is_file()
+    # bop_toolkit's name rule: <method>_<dataset>-<split>[-<split type>]
+    assert (run / "eval" / "lmo-train_pbr" / "ssconvjax_lmo-train-pbr.csv").is_file()

@@ -51,6 +51,7 @@ from ssconv_jax.pipelines.scaffold import (
     fill_size_priors,
     trained_objects,
 )
+from ssconv_jax.pipelines.sensor_noise import SensorNoise
 from ssconv_jax.training.config import TrainConfig
 
 __all__ = ["CategoryLoss", "CategoryRunConfig", "demo_category", "describe_category_eval",
@@ -95,7 +96,10 @@ class CategoryRunConfig(ConfigMixin):
     data). max_points: pixels kept per instance in memory. augment_*: jitter of the observed
     cloud (the original uses none: 0, 0). vote_weight / nocs_weight: loss weights of the
     per-point votes (ours; the original has no vote term: 0) and the NOCS term. loss: the
-    loss options that depart from the original's (:class:`CategoryLoss`).
+    loss options that depart from the original's (:class:`CategoryLoss`). sensor_noise:
+    training-time depth noise, holes and colour changes of a real sensor
+    (:mod:`ssconv_jax.pipelines.sensor_noise`, as the instance runs; ``SensorNoise.off()``, the
+    original's, trains on the clouds as read).
     capacity_margin: measured capacities are the largest occupancy times this (>= 1).
     val_fraction: instances held out of the train split to pick the best checkpoint (by
     ``val_10deg5cm``); eval_samples: how many of them are scored at each evaluation.
@@ -123,6 +127,7 @@ class CategoryRunConfig(ConfigMixin):
     eval_samples: int = 128
     train_subsets: tuple[tuple[str, float], ...] | None = None
     loss: CategoryLoss = field(default_factory=CategoryLoss)
+    sensor_noise: SensorNoise = field(default_factory=SensorNoise)
 
     def __post_init__(self):
         check_run_fields(self)
@@ -198,7 +203,7 @@ def _task(config: CategoryRunConfig, val_samples):
                          config.vote_weight, config.nocs_weight, evaluate=evaluate,
                          best_metric="val_10deg5cm" if val_samples else None,
                          rotation_loss=config.loss.rotation, length_unit=config.loss.lengths,
-                         nocs_loss=config.loss.nocs)
+                         nocs_loss=config.loss.nocs, noise=config.sensor_noise)
 
 
 HOOKS = TaskHooks("category", CategoryRunConfig, _load_samples, _build_model, _batches, _task)

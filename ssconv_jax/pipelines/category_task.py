@@ -35,6 +35,7 @@ from ssconv_jax.pipelines.scaffold import (
     collate_examples,
     eval_apply,
 )
+from ssconv_jax.pipelines.sensor_noise import SensorNoise, sensor_noise
 from ssconv_jax.training.state import TrainTask
 
 __all__ = ["LENGTH_UNITS", "MODEL_KEYS", "NOCS_LOSSES", "ORIGINAL_LOSS", "ROTATION_LOSSES",
@@ -243,11 +244,14 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
                   vote_weight: float = 1.0, nocs_weight: float = 1.0, evaluate=None,
                   best_metric: str | None = None, relative: bool = False,
                   rotation_loss: str = "sum", length_unit: str = "grid",
-                  nocs_loss: str = "l1") -> TrainTask:
+                  nocs_loss: str = "l1", noise: SensorNoise | None = None) -> TrainTask:
     """Training task: for stage 1 and the final pose, rotation + translation + size + NOCS
     losses (weights 1), plus ``vote_weight`` x :func:`category_vote_loss`. Augmentation: the
     observed cloud is jittered (+-rot_deg per Euler angle, +-trans_m), labels follow (NOCS and
-    size do not change).
+    size do not change); with ``noise`` it is then degraded like a real sensor's cloud
+    (:func:`~ssconv_jax.pipelines.sensor_noise.sensor_noise`: depth noise along the camera rays,
+    holes, colour; the NOCS labels of the points that stay are unchanged). ``noise`` needs
+    camera-frame clouds, so not ``relative`` ones.
 
     Loss options (defaults: ours; the original's: :data:`ORIGINAL_LOSS`, no votes, no
     augmentation): ``rotation_loss`` "sum" or "mean" over the columns of the per-column L2
@@ -267,6 +271,9 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
                              ("nocs_loss", nocs_loss, NOCS_LOSSES)):
         if v not in allowed:
             raise ValueError(f"{name}: expected one of {allowed}, got {v!r}")
+    if relative and noise is not None and noise.active:
+        raise ValueError("noise: the sensor degradations need camera-frame clouds (the camera at "
+                         "the origin); relative (tracking) inputs are in the previous box's frame")
     unit_m = cfg.encoder.scale if length_unit == "grid" else 1.0
 
     def init(rng, batch):
@@ -276,6 +283,8 @@ def category_task(net: CategoryPoseNet, rot_deg: float = 5.0, trans_m: float = 0
     def loss(params, batch_stats, batch, rng, train):
         ka, kd = jax.random.split(rng)
         b = augment(batch, ka, rot_deg, trans_m) if train else batch
+        if train and noise is not None:
+            b = sensor_noise(b, jax.random.fold_in(rng, 2), noise)
         out, upd = net.apply({"params": params, "batch_stats": batch_stats},
                              *[b[k] for k in MODEL_KEYS], train=train, rngs={"dropout": kd},
                              mutable=["batch_stats"])

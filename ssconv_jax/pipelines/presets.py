@@ -61,6 +61,7 @@ from ssconv_jax.models.configs import (
 from ssconv_jax.pipelines.category_run import CategoryLoss, CategoryRunConfig
 from ssconv_jax.pipelines.driver import DemoConfig
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
+from ssconv_jax.pipelines.sensor_noise import SensorNoise
 from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 from ssconv_jax.training.config import TrainConfig
 
@@ -188,7 +189,8 @@ def category_gpu() -> DemoConfig:
         train=TrainConfig(steps=100000, batch_size=64, lr=0.01, b1=0.5, decay_steps=10000,
                           log_every=100, checkpoint_every=5000, eval_every=5000, out_dir=None),
         augment_rot_deg=0.0, augment_trans_m=0.0, vote_weight=0.0, nocs_weight=1.0,
-        loss=CategoryLoss.original(), max_points=4096, eval_samples=512)
+        loss=CategoryLoss.original(), sensor_noise=SensorNoise.off(), max_points=4096,
+        eval_samples=512)
     data = NocsDemoData(n_train_scenes=200, n_test_scenes=12, frames_per_scene=16, workers=8,
                         synth=NocsSynthConfig(train_models=24))
     return DemoConfig("gpu", run, data)

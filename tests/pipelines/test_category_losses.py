@@ -39,6 +39,7 @@ def test_category_gpu_preset_is_the_original_and_cpu_is_unchanged():
     assert m.head.kind == "mlp" and m.steering.levels is None and m.two_stage
     assert r.loss == CategoryLoss("mean", "metre", "l2") == CategoryLoss.original()
     assert (r.augment_rot_deg, r.augment_trans_m, r.vote_weight, r.nocs_weight) == (0, 0, 0, 1)
+    assert not r.sensor_noise.active  # the original trains on the clouds as read
     assert (r.train.batch_size, r.train.lr, r.train.b1, r.train.decay_steps, r.train.steps) == (
         64, 0.01, 0.5, 10000, 100000)
     c = category_cpu().run
@@ -48,3 +49,18 @@ def test_category_gpu_preset_is_the_original_and_cpu_is_unchanged():
         CategoryRunConfig.from_dict({"loss": {"rotation": "median"}})
     with pytest.raises(ConfigError, match="weight of real/train must be > 0"):
         CategoryRunConfig.from_dict({"train_subsets": [["real/train", 0]]})
+
+
+def test_sensor_noise_is_on_for_category_runs_and_refused_for_relative_inputs():
+    from ssconv_jax.models.category import CategoryPoseNet
+    from ssconv_jax.models.configs import CategoryPoseConfig
+    from ssconv_jax.pipelines.category_task import category_task
+    from ssconv_jax.pipelines.sensor_noise import SensorNoise
+
+    assert CategoryRunConfig().sensor_noise == SensorNoise() and category_cpu().run.sensor_noise.active
+    net = CategoryPoseNet(CategoryPoseConfig())
+    with pytest.raises(ValueError, match="noise: the sensor degradations need camera-frame"):
+        category_task(net, relative=True, noise=SensorNoise())
+    category_task(net, relative=True, noise=SensorNoise.off())  # nothing to degrade: accepted
+    off = CategoryRunConfig.from_dict({"sensor_noise": SensorNoise.off().to_dict()})
+    assert not off.sensor_noise.active

@@ -13,10 +13,18 @@ after a compiling warm-up:
 
 and, as wholes: the eval forward, the train-mode forward + loss, value_and_grad, and the full
 train step (Trainer.step: + Adam). Sum of the parts vs the whole forward shows what fusion
-across components saves; grad - forward is the backward pass. No jax.profiler involved.
+across components saves; grad - forward is the backward pass.
+
+``--trace`` adds where the time of the compiled training step goes: a few ``Trainer.step`` calls
+under ``jax.profiler``, each executed XLA op's self time (nested ops subtracted) attributed by
+its HLO metadata to forward / backward (``transpose(...)`` in the op name), the network part
+(backbone, encoder rest = voxelise + Tensor-to-Point, steering, heads, loss + optimiser) and the
+op's kind (conv, kernel, rulebook, norm, gate, dropout, pool, other); also the host time of
+building the next batch. ``--skip-parts`` / ``--skip-wholes`` leave out the other sections.
 
     python3 benchmarks/pipeline_profile.py            # CPU preset, ~5 min
     python3 benchmarks/pipeline_profile.py --full     # GPU preset
+    python3 benchmarks/pipeline_profile.py --trace --skip-parts --data DEMO_DATA  # the step only
 
 Writes ``benchmarks/results/pipeline_profile{,_full}.json`` and ``.png``.
 """
@@ -62,31 +70,25 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--dataflow", default=None, help="override the config's dataflow")
     ap.add_argument("--work", default="/tmp/ssconv_plain12")
+    ap.add_argument("--data", default=None, help="a BOP dataset root (default: plain12_table.py's)")
+    ap.add_argument("--trace", action="store_true", help="break the training step down (jax.profiler)")
+    ap.add_argument("--trace-steps", type=int, default=4)
+    ap.add_argument("--skip-parts", action="store_true", help="skip the separately jitted components")
+    ap.add_argument("--skip-wholes", action="store_true", help="skip the whole forward / step timings")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
 
-    from ssconv_jax.core.basis import steerable_kernel
-    from ssconv_jax.core.conv import apply_rulebook
-    from ssconv_jax.core.gate import gate, gate_irreps
-    from ssconv_jax.core.norm import field_statistics, normalize_fields
-    from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
-    from ssconv_jax.core.pool import _pool_features
-    from ssconv_jax.core.rulebook import conv_rulebook, pool_rulebook
     from ssconv_jax.data.batching import collate, make_example
-    from ssconv_jax.models.heads import HEADS
     from ssconv_jax.models.instance import InstancePoseNet
-    from ssconv_jax.models.steering import FeatureSteering
     from ssconv_jax.pipelines.instance_run import load_split
     from ssconv_jax.pipelines.instance_task import MODEL_KEYS, instance_task
     from ssconv_jax.pipelines.presets import instance_cpu, instance_gpu
     from ssconv_jax.pipelines.scaffold import add_model_inputs, fill_capacities
-    from ssconv_jax.training.config import TrainConfig
-    from ssconv_jax.training.loop import Trainer
 
     mode_name = "full" if args.full else "quick"
     preset = (instance_gpu if args.full else instance_cpu)().run
     batch_size = args.batch or preset.train.batch_size
-    data = ensure_data(os.path.join(args.work, f"data_{mode_name}"), MODES[mode_name]["synth"])
+    data = args.data or ensure_data(os.path.join(args.work, f"data_{mode_name}"), MODES[mode_name]["synth"])
     objects = MODES[mode_name]["synth"]["objects"]
     samples = load_split(data, "train", objects, progress=False)
     enc = dataclasses.replace(preset.model.encoder, **MODES[mode_name]["model"],
@@ -97,7 +99,6 @@ def main() -> None:
     b = add_model_inputs(collate([make_example(samples[i], rng, enc.n_points, 256)
                                   for i in range(batch_size)]), objects)
     inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]
-    points, rgb, valid, obj_index = inputs
     net = InstancePoseNet(cfg)
     variables = jax.jit(lambda k: net.init({"params": k, "dropout": k}, *inputs, train=False))(
         jax.random.PRNGKey(0))
@@ -122,6 +123,41 @@ def main() -> None:
             parts[name] = {"median_s": t["median_s"], "first_s": t["first_s"]}
         return fn(*a)
 
+    if not args.skip_parts:
+        profile_parts(record, enc, cfg, net, variables, params, inputs, objects)
+    # ---- wholes
+    task = instance_task(net, vote_weight=1.0)
+    bj = {k: jnp.asarray(v) for k, v in b.items() if not isinstance(v, np.ndarray) or v.dtype != object}
+    if not args.skip_wholes:
+        profile_wholes(res["whole"], net, task, variables, params, inputs, bj, batch_size, R)
+    if args.trace:
+        res["trace"] = trace_step(preset, cfg, samples, batch_size, args.trace_steps)
+        log(trace_table(res["trace"]))
+    res["machine"]["loadavg_end"] = list(os.getloadavg())
+    total = sum(p["median_s"] for p in parts.values())
+    res["sum_of_parts_s"] = total
+    tag = ("" if mode_name == "quick" else "_full") + args.tag
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, f"pipeline_profile{tag}.json"), "w") as fh:
+        json.dump(res, fh, indent=1, default=float)
+    if parts and res["whole"]:
+        plot(res, os.path.join(RESULTS, f"pipeline_profile{tag}.png"))
+        log(table(res))
+
+
+def profile_parts(record, enc, cfg, net, variables, params, inputs, objects) -> None:
+    """Every inference component jitted alone on the real intermediate values of one forward."""
+    from ssconv_jax.core.basis import steerable_kernel
+    from ssconv_jax.core.conv import apply_rulebook
+    from ssconv_jax.core.gate import gate, gate_irreps
+    from ssconv_jax.core.norm import field_statistics, normalize_fields
+    from ssconv_jax.core.point_voxel import point_features, tensor_to_point, voxelize
+    from ssconv_jax.core.pool import _pool_features
+    from ssconv_jax.core.rulebook import conv_rulebook, pool_rulebook
+    from ssconv_jax.models.heads import HEADS
+    from ssconv_jax.models.steering import FeatureSteering
+
+    points, rgb, valid, obj_index = inputs
     # ---- voxelise
     vox = jax.jit(lambda p, c, m: jax.vmap(lambda p, f, v: voxelize(
         p, f, v, enc.voxel_size, (enc.grid,) * 3, capacity=enc.input_capacity))(p, point_features(c, m), m))
@@ -175,12 +211,15 @@ def main() -> None:
         q, f2, _, _ = record("feature steering", sfn, sv, level_feats, points, valid, out["R1"], out["t1"])
         cq = jnp.sum(q * valid[..., None], 1) / jnp.sum(valid, 1)[:, None]
         record("head 2", hfn, params["head2"], f2, (q - cq[:, None]) / enc.scale, obj_index, valid)
-    # ---- wholes
-    whole = res["whole"]
+
+
+def profile_wholes(whole, net, task, variables, params, inputs, bj, batch_size, R) -> None:
+    """The eval forward, train-mode forward + loss, value_and_grad and Trainer.step, timed whole."""
+    from ssconv_jax.training.config import TrainConfig
+    from ssconv_jax.training.loop import Trainer
+
     fwd = jax.jit(lambda v, *a: net.apply(v, *a, train=False)["R"])
     whole["eval forward"] = timeit(fwd, variables, *inputs, repeats=R)
-    task = instance_task(net, vote_weight=1.0)
-    bj = {k: jnp.asarray(v) for k, v in b.items() if not isinstance(v, np.ndarray) or v.dtype != object}
     key = jax.random.PRNGKey(1)
     lfn = jax.jit(lambda p, bs, batch: task.loss(p, bs, batch, key, True)[0])
     whole["train forward + loss"] = timeit(lfn, params, variables["batch_stats"], bj, repeats=R)
@@ -197,15 +236,129 @@ def main() -> None:
         ts.append(time.perf_counter() - t0)
     whole["train step"] = {"median_s": float(np.median(ts[1:])), "first_s": ts[0], "times": ts[1:],
                            "compile_count": trainer.compile_count}
-    res["machine"]["loadavg_end"] = list(os.getloadavg())
-    total = sum(p["median_s"] for p in parts.values())
-    res["sum_of_parts_s"] = total
-    tag = ("" if mode_name == "quick" else "_full") + args.tag
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, f"pipeline_profile{tag}.json"), "w") as fh:
-        json.dump(res, fh, indent=1, default=float)
-    plot(res, os.path.join(RESULTS, f"pipeline_profile{tag}.png"))
-    log(table(res))
+
+
+def _self_times(profile_dir: str) -> dict:
+    """Self time (ns) of every XLA op name in the newest trace under ``profile_dir``: the ops
+    of one thread line nest in time (a while loop holds its body's ops), children subtracted."""
+    import collections
+    import glob
+
+    from jax.profiler import ProfileData
+
+    path = max(glob.glob(os.path.join(profile_dir, "**", "*.xplane.pb"), recursive=True),
+               key=os.path.getmtime)
+    selfs = collections.Counter()
+    for plane in ProfileData.from_file(path).planes:
+        for line in plane.lines:
+            if "XLAEigen" not in line.name and "Stream" not in line.name:
+                continue  # XLA's compute threads (CPU) / streams (GPU)
+            stack = []  # [end, name, self]
+            for st, du, nm in sorted(((e.start_ns, e.duration_ns, e.name) for e in line.events),
+                                     key=lambda e: (e[0], -e[1])):
+                while stack and stack[-1][0] <= st:
+                    _, n, v = stack.pop()
+                    selfs[n] += v
+                if stack:
+                    stack[-1][2] -= du
+                stack.append([st + du, nm, du])
+            for _, n, v in stack:
+                selfs[n] += v
+    return selfs
+
+
+#: op kinds, by the first of these fragments found in an op's name stack
+_KINDS = (("apply_rulebook", "conv"), ("_kernel", "kernel"), ("_build", "rulebook"),
+          ("rulebook", "rulebook"), ("/norm", "norm"), ("gate", "gate"), ("dropout", "dropout"),
+          ("pool", "pool"))
+
+
+def _category(op_name: str) -> tuple[str, str, str]:
+    """(fwd / bwd, network part, op kind) of an HLO op's metadata name."""
+    direction = "bwd" if "transpose(" in op_name else "fwd"
+    if "/backbone/" in op_name:
+        part = "backbone"
+    elif "/encoder/" in op_name:
+        part = "encoder rest (voxelise, Tensor-to-Point)"
+    elif "/steering/" in op_name:
+        part = "steering"
+    elif "/head1/" in op_name or "/head2/" in op_name:
+        part = "heads"
+    else:
+        part = "loss, optimiser, other"
+    kind = next((k for frag, k in _KINDS if frag in op_name), "other")
+    return direction, part, kind
+
+
+def trace_step(preset, cfg, samples, batch_size: int, steps: int) -> dict:
+    """Where a compiled ``Trainer.step`` of the demo's task spends its time (see the docstring)."""
+    import re
+    import tempfile
+
+    from ssconv_jax.models.instance import InstancePoseNet
+    from ssconv_jax.pipelines.instance_task import InstanceBatches, instance_task
+    from ssconv_jax.training.loop import Trainer
+    from ssconv_jax.training.parallel import replicate, shard_batch
+
+    net = InstancePoseNet(cfg)
+    task = instance_task(net, preset.augment_rot_deg, preset.augment_trans_m, preset.augment_so3,
+                         preset.vote_weight, noise=preset.sensor_noise)
+    batches = InstanceBatches(samples, cfg.object_ids, batch_size, cfg.encoder.n_points,
+                              preset.n_model_points, seed=preset.train.seed)
+    trainer = Trainer(task, dataclasses.replace(preset.train, batch_size=batch_size, out_dir=None,
+                                                progress=False))
+    state = trainer.init_state(batches(0))
+    hlo = trainer._step.lower(replicate(state, trainer.mesh),
+                              shard_batch(batches(0), trainer.mesh)).compile().as_text()
+    names = {}
+    for line in hlo.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
+        if m:
+            names[m.group(1)] = m.group(2)
+    host, step_s = [], []
+    for s in range(2):  # warm-up (compiles)
+        state, m = trainer.step(state, batches(s))
+        jax.block_until_ready(m["loss"])
+    for s in range(2, 2 + steps):  # untraced: host batch time, step time
+        t0 = time.perf_counter()
+        batch = batches(s)
+        host.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        state, m = trainer.step(state, batch)
+        jax.block_until_ready(m["loss"])
+        step_s.append(time.perf_counter() - t0)
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        for s in range(2 + steps, 2 + 2 * steps):
+            state, m = trainer.step(state, batches(s))
+            jax.block_until_ready(m["loss"])
+        jax.profiler.stop_trace()
+        selfs = _self_times(d)
+    cats: dict = {}
+    for name, ns in selfs.items():
+        if name in names:
+            key = " | ".join(_category(names[name]))
+        elif name.startswith("ThunkExecutor") or "Await" in name:
+            key = "executor overhead"
+        else:
+            key = "unattributed ops"
+        cats[key] = cats.get(key, 0.0) + ns / 1e9 / steps
+    return {"steps": steps, "step_median_s": float(np.median(step_s)),
+            "host_batch_median_s": float(np.median(host)),
+            "op_seconds_per_step": dict(sorted(cats.items(), key=lambda kv: -kv[1])),
+            "note": "op seconds are summed over XLA's threads (can exceed the step's wall time)"}
+
+
+def trace_table(tr: dict) -> str:
+    total = sum(tr["op_seconds_per_step"].values())
+    lines = [f"train step {1000 * tr['step_median_s']:.1f} ms (median), host batch "
+             f"{1000 * tr['host_batch_median_s']:.1f} ms; op time summed over threads "
+             f"{1000 * total:.1f} ms/step", "", "| direction / part / kind | ms per step | share |",
+             "|---|---|---|"]
+    for k, v in tr["op_seconds_per_step"].items():
+        if v >= 0.002 * total:
+            lines.append(f"| {k} | {1000 * v:.1f} | {100 * v / total:.1f} % |")
+    return "\n".join(lines)
 
 
 def table(res: dict) -> str:

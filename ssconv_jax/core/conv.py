@@ -4,8 +4,9 @@ Dataflows (same result; pick with ``dataflow=``):
 
 - ``"gather_scatter"`` (default): per offset, gather the compacted input rows, one GEMM with
   that offset's (C_in, C_out) slice, one sorted scatter-add into the output rows, in chunks up
-  to the offset's measured pair count (``pair_conv.py``: padding costs at most one chunk; a
-  stacked batch is folded into the rows). Submanifold rulebooks do the centre offset as a plain
+  to the offset's measured pair count (``pair_conv.py``: padding costs at most one chunk, whose
+  size follows the list length and channels, ``pair_conv.chunk_rows``; a stacked batch is
+  folded into the rows). Submanifold rulebooks do the centre offset as a plain
   matmul (no gather, no scatter).
 - ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
@@ -28,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from ssconv_jax.core.checks import as_irreps
-from ssconv_jax.core.pair_conv import pair_conv, pair_conv_batched
+from ssconv_jax.core.pair_conv import current_chunking, pair_conv, pair_conv_batched
 from ssconv_jax.core.rulebook import Rulebook, conv_rulebook
 from ssconv_jax.core.sparse import SparseTensor
 
@@ -103,17 +104,26 @@ def _table_batched(features, rulebook: Rulebook, kernel):
     return jnp.where(rulebook.out_mask[..., None], out.reshape(B, cap_out, -1), 0)
 
 
-@functools.partial(jax.jit, static_argnames=("dataflow",))
-def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW):
+def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW,
+                   chunk: int | str | None = None):
     """Output features (cap_out, C_out) of features (cap_in, C_in) through ``rulebook``.
 
     ``kernel`` is (W, C_in, C_out) or (s, s, s, C_in, C_out); offset o of the rulebook uses
-    kernel[o] (raster order). Rows that are not output sites come out as zeros.
+    kernel[o] (raster order). Rows that are not output sites come out as zeros. ``chunk``: the
+    "gather_scatter" chunking (``pair_conv.pair_conv``; None: the policy of
+    ``pair_conv.chunking`` when this is called, "auto" by default).
     """
+    return _apply_rulebook(features, rulebook, kernel, dataflow,
+                           current_chunking() if chunk is None else chunk)
+
+
+@functools.partial(jax.jit, static_argnames=("dataflow", "chunk"))
+def _apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
     if dataflow == AUTO_DATAFLOW:
         dataflow = AUTO_DATAFLOWS["submanifold" if rulebook.submanifold else "dilating"]
     if features.ndim > 3:  # several batch axes: vmap down to one
-        return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
+        return jax.vmap(lambda f, rb: _apply_rulebook(f, rb, kernel, dataflow, chunk))(
+            features, rulebook)
     if features.ndim == 3:  # stacked batch, shared kernel: fold the batch into the rows
         if dataflow == "table":
             return _table_batched(features, rulebook, kernel)
@@ -121,9 +131,10 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
             features, kernel = _check(features, rulebook, kernel)
             out = pair_conv_batched(features, kernel, rulebook.in_idx, rulebook.out_idx,
                                     rulebook.counts, submanifold=rulebook.submanifold,
-                                    cap_out=rulebook.out_capacity)
+                                    cap_out=rulebook.out_capacity, chunk=chunk)
             return jnp.where(rulebook.out_mask[..., None], out, 0)
-        return jax.vmap(lambda f, rb: apply_rulebook(f, rb, kernel, dataflow))(features, rulebook)
+        return jax.vmap(lambda f, rb: _apply_rulebook(f, rb, kernel, dataflow, chunk))(
+            features, rulebook)
     W = rulebook.num_offsets
     c_out = kernel.shape[-1]
     features, kernel = _check(features, rulebook, kernel)
@@ -132,7 +143,7 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
     centre = W // 2 if rulebook.submanifold else None
     if dataflow == "gather_scatter":
         out = pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
-                        submanifold=rulebook.submanifold, cap_out=cap_out)
+                        submanifold=rulebook.submanifold, cap_out=cap_out, chunk=chunk)
     elif dataflow == "segment_sum":
         g = _gather(features, rulebook.in_idx)  # (W, P, C_in)
         y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)

@@ -3,11 +3,15 @@ the offset's compacted pair list, visiting only the chunks that hold valid pairs
 
 Pair lists have a static length (the rulebook's ``pair_capacity``) but hold ``counts[o]`` valid
 pairs first (valid output rows ascending). The loop over an offset's list runs over chunks of
-``CHUNK_ROWS`` pairs up to ``ceil(counts[o] / CHUNK_ROWS)``: a trip count measured from the
-rulebook at run time, so the padding of a list costs at most one partial chunk instead of its
-whole static length (on object surfaces an offset's list is 30-60 % full). Per output row the
-sum order is the same as a full-length pass (centre first, then offsets in raster order, one
-GEMM row each), so outputs are bit-identical to it.
+q pairs up to ``ceil(counts[o] / q)``: a trip count measured from the rulebook at run time, so
+the padding of a list costs at most one partial chunk instead of its whole static length (on
+object surfaces an offset's list is 30-60 % full; on the pose networks' coarse levels 8-20 %).
+q is static and follows the list length and channels (:func:`chunk_rows`: one chunk of a short
+list with wide channels would be mostly padding; a long list's chunks amortise the loop
+overhead); :func:`chunking` selects the previous fixed ``CHUNK_ROWS``. Per output row the sum
+order is the same as a full-length pass (centre first, then offsets in raster order, one GEMM
+row each), so outputs are bit-identical to it whenever a list fits one chunk, and equal to
+rounding otherwise (GEMMs of another shape may round differently).
 
 A data-dependent trip count is a ``while_loop``, which reverse-mode autodiff cannot go through,
 so the op has a custom VJP whose backward pass runs the same chunked loops (feature gradient:
@@ -21,17 +25,77 @@ whose data-dependent loops would run to the largest sample with masked updates.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 
-__all__ = ["CHUNK_ROWS", "pair_conv", "pair_conv_batched"]
+__all__ = ["CHUNKINGS", "CHUNK_ROWS", "chunk_rows", "chunking", "current_chunking", "pair_conv",
+           "pair_conv_batched"]
 
-#: Pairs per chunk: large enough that the per-chunk GEMM and scatter dominate the loop overhead,
-#: small enough that a list's last partial chunk wastes little (4096 measured 2.2-2.5x faster
-#: than the full-length pass on 104k surface sites at 32 / 64 channels; other sizes not swept).
+#: The largest chunk, and the one chunk size of ``chunking("fixed")`` (the only one before the
+#: adaptive rule): 4096 measured 2.2-2.5x faster than the full-length pass on 104k surface
+#: sites at 32 / 64 channels.
 CHUNK_ROWS = 4096
+#: Smallest chunk of the adaptive rule.
+MIN_CHUNK_ROWS = 32
+#: Cost model of the adaptive rule (XLA:CPU): one loop iteration costs about as much as this
+#: many multiply-adds, a pair row about c_in * c_out + ROW_MOVE_MACS * (c_in + c_out) (GEMM row,
+#: gather and scatter), and an offset's list is assumed LIST_FILL full (the demo's lists are
+#: 8-49 % full). Fitted to forward + backward timings of the instance demo's 12 rulebooks.
+ITERATION_MACS = 150_000
+ROW_MOVE_MACS = 4
+LIST_FILL = 0.25
+#: Most chunks the "auto" rule gives a list: on 104k-row lists at 32 / 64 channels 4096-row
+#: chunks were 5-12 % faster than the model's 2048 / 1024.
+MAX_CHUNKS_PER_LIST = 16
+#: Chunking policies: "auto" = :func:`chunk_rows`, "fixed" = CHUNK_ROWS for every list.
+CHUNKINGS = ("auto", "fixed")
+_CHUNKING = ["auto"]
+
+
+def chunk_rows(P: int, c_in: int, c_out: int, backend: str | None = None) -> int:
+    """Chunk size of the "auto" policy for a list of static length ``P`` at (c_in, c_out).
+
+    Expected cost per offset with n valid pairs: (n / q + 1/2) iterations of
+    (ITERATION_MACS + q * row) (the last chunk is half padding on average), minimal at
+    q* = sqrt(2 n ITERATION_MACS / row); n is taken as LIST_FILL * P and q* rounded to a power of
+    two. Small lists with wide channels (coarse levels) get small chunks: a 4096-row chunk there
+    computes mostly padding. Long lists keep at most MAX_CHUNKS_PER_LIST chunks (there larger
+    GEMMs and scatters run faster per row than the model assumes). Clamped to
+    [MIN_CHUNK_ROWS, CHUNK_ROWS] and to P. Measured on CPU only: other backends (``backend``,
+    default ``jax.default_backend()``) keep CHUNK_ROWS.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    if backend != "cpu":
+        return max(1, min(CHUNK_ROWS, P))
+    row = c_in * c_out + ROW_MOVE_MACS * (c_in + c_out)
+    best = (2.0 * max(1.0, LIST_FILL * P) * ITERATION_MACS / max(row, 1)) ** 0.5
+    q = max(2 ** int(round(math.log2(max(best, 1.0)))),
+            2 ** int(math.ceil(math.log2(max(P / MAX_CHUNKS_PER_LIST, 1.0)))), MIN_CHUNK_ROWS)
+    return max(1, min(P, CHUNK_ROWS, q))
+
+
+@contextlib.contextmanager
+def chunking(policy: str):
+    """Within the block, :func:`pair_conv` calls without an explicit ``chunk`` use ``policy``
+    ("auto" (the default) or "fixed": every list in CHUNK_ROWS chunks, the previous behaviour,
+    kept selectable for A/B measurements). Read when a function is traced: an already compiled
+    function keeps the policy it was traced with. Outputs are the same to float rounding."""
+    if policy not in CHUNKINGS:
+        raise ValueError(f"policy: unknown {policy!r}; choose one of {CHUNKINGS}")
+    _CHUNKING.append(policy)
+    try:
+        yield
+    finally:
+        _CHUNKING.pop()
+
+
+def current_chunking() -> str:
+    """The policy :func:`chunking` set (innermost), "auto" outside any."""
+    return _CHUNKING[-1]
 
 
 #: Largest stacked batch whose merge finds each position's sample by comparing with every
@@ -39,10 +103,10 @@ CHUNK_ROWS = 4096
 COMPARE_ALL_MAX_BATCH = 64
 
 
-def _chunks(idx, counts, pad_value):
+def _chunks(idx, counts, pad_value, chunk):
     """(lists padded to a multiple of the chunk, chunk size, chunks per offset (dynamic))."""
     P = idx.shape[-1]
-    q = max(1, min(CHUNK_ROWS, P))
+    q = max(1, min(chunk, P))
     p_pad = -(-P // q) * q
     if p_pad != P:
         idx = jnp.pad(idx, ((0, 0), (0, p_pad - P)), constant_values=pad_value)
@@ -56,10 +120,10 @@ def _gather(x, idx):
     return x.at[idx].get(mode="fill", fill_value=0)
 
 
-def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out):
+def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
     n_in = features.shape[0]
-    ii, q, n_chunks = _chunks(in_idx, counts, n_in)
-    oi, _, _ = _chunks(out_idx, counts, cap_out)
+    ii, q, n_chunks = _chunks(in_idx, counts, n_in, chunk)
+    oi, _, _ = _chunks(out_idx, counts, cap_out, chunk)
     if centre is not None:
         out = features @ kernel[centre]
     else:
@@ -82,10 +146,10 @@ def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out
     return out
 
 
-def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g):
+def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g, chunk):
     n_in, cap_out = features.shape[0], g.shape[0]
-    ii, q, n_chunks = _chunks(in_idx, counts, n_in)
-    oi, _, _ = _chunks(out_idx, counts, cap_out)
+    ii, q, n_chunks = _chunks(in_idx, counts, n_in, chunk)
+    oi, _, _ = _chunks(out_idx, counts, cap_out, chunk)
     d_kernel = jnp.zeros_like(kernel)
     if centre is not None:
         d_feat = g @ kernel[centre].T
@@ -114,26 +178,28 @@ def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g):
     return d_feat, d_kernel
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out):
-    return _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
+    return _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk)
 
 
-def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out):
-    out = _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out)
+def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
+    out = _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk)
     return out, (features, kernel, in_idx, out_idx, counts)
 
 
-def _pair_conv_bwd(offsets, centre, cap_out, res, g):
+def _pair_conv_bwd(offsets, centre, cap_out, chunk, res, g):
     features, kernel, in_idx, out_idx, counts = res
-    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g)
+    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g,
+                                 chunk)
     return d_feat, d_kernel, None, None, None  # integer pair lists: no cotangent
 
 
 _pair_conv.defvjp(_pair_conv_fwd, _pair_conv_bwd)
 
 
-def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, cap_out: int):
+def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, cap_out: int,
+              chunk: int | str | None = None):
     """out (cap_out, C_out) = sum over offsets o and valid pairs (i, p) of features[i] @ kernel[o]
     scattered to row p.
 
@@ -142,15 +208,24 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
     n_in / cap_out); counts (W,) int32 valid pairs per offset (may exceed P on overflow: only P
     are used). ``submanifold``: the centre offset is the identity, done as one matmul over all
     rows (its list is empty). Rows that are not output sites are not masked here.
+    ``chunk``: pairs per loop iteration, or a policy of :data:`CHUNKINGS` (None: the one of
+    :func:`chunking`, "auto" by default); any choice gives the same result to float rounding.
     """
     W = kernel.shape[0]
     centre = W // 2 if submanifold else None
     offsets = tuple(o for o in range(W) if o != centre)
-    return _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, int(cap_out))
+    chunk = current_chunking() if chunk is None else chunk
+    if chunk == "fixed":
+        chunk = CHUNK_ROWS
+    elif chunk == "auto":
+        chunk = chunk_rows(in_idx.shape[-1], kernel.shape[-2], kernel.shape[-1])
+    elif isinstance(chunk, str):
+        raise ValueError(f"chunk: unknown policy {chunk!r}; choose one of {CHUNKINGS} or an int")
+    return _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, int(cap_out), chunk)
 
 
 def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold: bool,
-                      cap_out: int):
+                      cap_out: int, chunk: int | str | None = None):
     """:func:`pair_conv` on a stacked batch: features (B, n_in, C_in), lists (B, W, P), counts
     (B, W); returns (B, cap_out, C_out), each sample bit-identical to its own :func:`pair_conv`.
 
@@ -161,7 +236,7 @@ def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold:
     B, n_in, c_in = features.shape
     ins, outs, totals = merge_batch(in_idx, out_idx, counts, n_in, cap_out)
     out = pair_conv(features.reshape(B * n_in, c_in), kernel, ins, outs, totals,
-                    submanifold=submanifold, cap_out=B * cap_out)
+                    submanifold=submanifold, cap_out=B * cap_out, chunk=chunk)
     return out.reshape(B, cap_out, -1)
 
 

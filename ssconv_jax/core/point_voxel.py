@@ -15,6 +15,7 @@ symmetric under the cube's rotations, so interpolation commutes with grid rotati
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from typing import NamedTuple, Sequence
 
@@ -24,10 +25,12 @@ import numpy as np
 
 from ssconv_jax.core.checks import as_irreps
 from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys
+from ssconv_jax.core.rulebook import uses_dense_lookup
 from ssconv_jax.core.sparse import SparseTensor
 
-__all__ = ["INTERPOLATIONS", "RGB_MEAN", "VoxelGrid", "lookup_sites", "nearest3_interpolate",
-           "point_features", "tensor_to_point", "trilinear_interpolate", "voxelize"]
+__all__ = ["COMBINES", "INTERPOLATIONS", "LOOKUPS", "RGB_MEAN", "VoxelGrid", "interpolation_path",
+           "lookup_sites", "nearest3_interpolate", "point_features", "tensor_to_point",
+           "trilinear_interpolate", "voxelize"]
 
 RGB_MEAN = (0.485, 0.456, 0.406)
 
@@ -122,10 +125,31 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
 def lookup_sites(st: SparseTensor, coords):
     """Row of each query coordinate (..., 3) int32 in one (unbatched) ``st``, or -1 if inactive.
 
-    Sort + searchsorted on int32 keys, like the rulebooks; queries outside the grid give -1.
+    On grids small enough for the rulebooks' dense lookup (``rulebook.uses_dense_lookup``): one
+    scatter of the rows into a dense grid and one gather per query (no sort). Otherwise sort +
+    searchsorted on int32 keys, like the rulebooks. Same result either way; queries outside the
+    grid give -1.
     """
     shape = st.spatial_shape
     keys = encode_keys(st.coords, st.mask, shape)
+    if _PATH[-1][1] == "auto" and uses_dense_lookup(shape, st.capacity):
+        return _lookup_dense(keys, coords, shape)
+    return _lookup_sorted(keys, coords, shape)
+
+
+def _lookup_dense(keys, coords, shape):
+    """:func:`lookup_sites` through a dense (X * Y * Z,) grid of rows (-1 = inactive)."""
+    X, Y, Z = shape
+    cells = X * Y * Z
+    grid = jnp.full((cells,), -1, jnp.int32)
+    grid = grid.at[keys].set(jnp.arange(keys.shape[0], dtype=jnp.int32), mode="drop")  # EMPTY_KEY drops
+    inside = jnp.all((coords >= 0) & (coords < jnp.asarray(shape)), axis=-1)
+    q = jnp.where(inside, (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2], cells)
+    return grid.at[q].get(mode="fill", fill_value=-1)
+
+
+def _lookup_sorted(keys, coords, shape):
+    """:func:`lookup_sites` by sorting the keys and searching the queries."""
     order = jnp.argsort(keys).astype(jnp.int32)
     sk = keys[order]
     inside = jnp.all((coords >= 0) & (coords < jnp.asarray(shape)), axis=-1)
@@ -139,13 +163,63 @@ def lookup_sites(st: SparseTensor, coords):
 _CORNERS = np.array(list(itertools.product((0, 1), repeat=3)), np.int32)  # (8, 3)
 _BLOCK = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int32)  # (27, 3)
 
+#: How the K weighted rows of every point are summed: "gather" gathers (N, K, C) rows and
+#: contracts the weights; "matrix" scatters the weights into an (N, capacity) interpolation
+#: matrix and multiplies it with the (capacity, C) features (backward: its transpose times the
+#: cotangent, instead of a scatter-add of (N, K, C) rows onto few rows, which is slow on
+#: XLA:CPU); "auto" takes "matrix" up to MATRIX_MAX_ROWS rows, "gather" beyond (where the
+#: matrix is mostly zeros). Same result to float rounding.
+COMBINES = ("auto", "gather", "matrix")
+#: Largest capacity for which "auto" builds the interpolation matrix (measured at 256 points,
+#: batch 16, forward + backward: at 32-112 rows the matrix took 1-2.5 ms against 7-76 ms for the
+#: gather; at 240-560 rows 11-12 ms against 2.5-3.6 ms).
+MATRIX_MAX_ROWS = 128
+#: Site lookups of :func:`lookup_sites`: "auto" (dense grid where small enough) or "sorted".
+LOOKUPS = ("auto", "sorted")
+_PATH = [("auto", "auto")]
 
-def trilinear_interpolate(st: SparseTensor, grid_points, valid=None):
+
+@contextlib.contextmanager
+def interpolation_path(combine: str = "auto", lookup: str = "auto"):
+    """Within the block, interpolations without an explicit ``combine`` sum their corners with
+    ``combine`` (:data:`COMBINES`) and :func:`lookup_sites` finds sites with ``lookup``
+    (:data:`LOOKUPS`). Outside any block both are "auto"; ("gather", "sorted") is the previous
+    implementation, kept selectable for A/B measurements. Same results to float rounding. Read
+    when a function is traced: a compiled function keeps the path it was traced with."""
+    if combine not in COMBINES:
+        raise ValueError(f"combine: unknown {combine!r}; choose one of {COMBINES}")
+    if lookup not in LOOKUPS:
+        raise ValueError(f"lookup: unknown {lookup!r}; choose one of {LOOKUPS}")
+    _PATH.append((combine, lookup))
+    try:
+        yield
+    finally:
+        _PATH.pop()
+
+
+def _combine(features, rows, w, combine: str | None):
+    """(N, C) = sum_k w[:, k] features[rows[:, k]] for rows (N, K) (-1: none, with w = 0)."""
+    combine = _PATH[-1][0] if combine is None else combine
+    if combine not in COMBINES:
+        raise ValueError(f"combine: unknown {combine!r}; choose one of {COMBINES}")
+    cap = features.shape[0]
+    if combine == "auto":
+        combine = "matrix" if cap <= MATRIX_MAX_ROWS else "gather"
+    if combine == "gather":
+        return jnp.einsum("nk,nkc->nc", w, features[jnp.maximum(rows, 0)])
+    n = rows.shape[0]
+    cols = jnp.where(rows >= 0, rows, cap)  # column cap collects the "none" entries
+    m = jnp.zeros((n, cap + 1), w.dtype).at[jnp.arange(n)[:, None], cols].add(w)
+    return m[:, :cap] @ features
+
+
+def trilinear_interpolate(st: SparseTensor, grid_points, valid=None, combine: str | None = None):
     """Features (N, C) at continuous grid positions ``grid_points`` (N, 3) of one sample.
 
     ``grid_points`` are in voxel units of ``st``'s grid: position g lies in voxel floor(g),
     whose centre is floor(g) + 0.5. Points whose 8 corners are all inactive (or ``valid``
-    False) get zero features. Returns (features (N, C), weight_sum (N,)).
+    False) get zero features. ``combine``: how the corners are summed (:data:`COMBINES`;
+    None: the one of :func:`interpolation_path`). Returns (features (N, C), weight_sum (N,)).
     """
     g = grid_points - 0.5
     base = jnp.floor(g).astype(jnp.int32)
@@ -158,11 +232,11 @@ def trilinear_interpolate(st: SparseTensor, grid_points, valid=None):
         w = jnp.where(valid[:, None], w, 0.0)
     wsum = jnp.sum(w, axis=-1)
     w = w / jnp.maximum(wsum, 1e-12)[:, None]
-    f = st.features[jnp.maximum(rows, 0)]  # (N, 8, C)
-    return jnp.einsum("nk,nkc->nc", w, f), wsum
+    return _combine(st.features, rows, w, combine), wsum
 
 
-def nearest3_interpolate(st: SparseTensor, grid_points, valid=None, k: int = 3):
+def nearest3_interpolate(st: SparseTensor, grid_points, valid=None, k: int = 3,
+                         combine: str | None = None):
     """The original's interpolation: inverse-distance weights of the ``k`` nearest active voxel
     centres, searched among the 27 voxels around the point's voxel (the original searches all
     sites; beyond 1.5 voxels its extra neighbours get small weights). Same arguments and
@@ -179,8 +253,7 @@ def nearest3_interpolate(st: SparseTensor, grid_points, valid=None, k: int = 3):
         w = jnp.where(valid[:, None], w, 0.0)
     n_used = jnp.sum(w > 0, axis=-1)
     w = w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), 1e-12)
-    f = st.features[jnp.maximum(r, 0)]
-    return jnp.einsum("nk,nkc->nc", w, f), n_used
+    return _combine(st.features, jnp.where(w > 0, r, -1), w, combine), n_used
 
 
 INTERPOLATIONS = {"trilinear": trilinear_interpolate, "nearest3": nearest3_interpolate}

@@ -79,3 +79,62 @@ def test_custom_vjp_matches_autodiff_of_the_reference(monkeypatch):
     for a, b in zip(got, want, strict=True):
         assert float(jnp.max(jnp.abs(b))) > 0.1  # a gradient that can be wrong
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_chunk_rows_rule():
+    # powers of two within [MIN_CHUNK_ROWS, CHUNK_ROWS], never past the list
+    for P, c_in, c_out in [(8960, 32, 38), (3840, 64, 76), (512, 128, 304), (20, 4, 4)]:
+        q = pc.chunk_rows(P, c_in, c_out, backend="cpu")
+        assert q <= min(P, pc.CHUNK_ROWS)
+        assert q == P or (q >= pc.MIN_CHUNK_ROWS and q & (q - 1) == 0)
+    # wide channels on a short list: small chunks; narrow channels on a long list: large ones
+    assert pc.chunk_rows(512, 128, 304, backend="cpu") <= 64
+    assert pc.chunk_rows(8960, 32, 38, backend="cpu") >= 512
+    assert pc.chunk_rows(8960, 32, 38, backend="gpu") == pc.CHUNK_ROWS  # only measured on CPU
+
+
+@pytest.mark.parametrize("mode", ["submanifold", "dilating"])
+def test_chunk_policies_agree_forward_and_backward(mode):
+    st, rb, k = _case(mode, seed=5)
+    w = jax.random.normal(jax.random.key(3), (rb.out_capacity, 4))
+
+    def run(chunk):
+        def loss(f, kk):
+            y = pc.pair_conv(f, kk, rb.in_idx, rb.out_idx, rb.counts, submanifold=rb.submanifold,
+                             cap_out=rb.out_capacity, chunk=chunk)
+            return jnp.sum(jnp.sin(y) * w), y
+        (_, y), g = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(st.features, k)
+        return y, g
+
+    ref_y, ref_g = run("fixed")
+    np.testing.assert_array_equal(ref_y, _full_length_pass(st.features, rb, k))
+    for chunk in ("auto", 5, 16):
+        y, g = run(chunk)
+        np.testing.assert_allclose(y, ref_y, rtol=0, atol=1e-5)
+        for a, b in zip(g, ref_g, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="chunk"):
+        run("nope")
+
+
+def test_chunking_context_selects_the_policy_at_trace_time():
+    st, rb, k = _case("submanifold", seed=6)
+    seen = []
+    real = pc._pair_conv
+
+    def spy(*args):
+        seen.append(args[-1])  # the resolved chunk size (a static argument)
+        return real(*args)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pc, "_pair_conv", spy)
+        with pc.chunking("fixed"):
+            assert pc.current_chunking() == "fixed"
+            sj.apply_rulebook(st.features, rb, k, "gather_scatter")
+        assert pc.current_chunking() == "auto"
+        sj.apply_rulebook(st.features, rb, k, "gather_scatter")
+    P = rb.in_idx.shape[-1]
+    assert seen == [pc.CHUNK_ROWS, pc.chunk_rows(P, 3, 4)]
+    with pytest.raises(ValueError, match="policy"):
+        with pc.chunking("nope"):
+            pass

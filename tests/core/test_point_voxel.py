@@ -125,3 +125,40 @@ def test_nearest3_matches_brute_force_knn_and_commutes_with_grid_rotations():
         fr, _ = nearest3_interpolate(rotate_sparse(st, R), jnp.asarray((g - 4.0) @ R.T + 4.0))
         D = np.asarray(irreps.D_from_matrix(jnp.asarray(R, jnp.float32)))
         np.testing.assert_allclose(np.asarray(fr), np.asarray(ours) @ D.T, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["trilinear", "nearest3"])
+def test_interpolation_combines_and_lookups_agree(method):
+    from ssconv_jax.core import point_voxel as pv
+
+    rng = np.random.default_rng(7)
+    irreps = e3nn.Irreps("2x0e + 1x1o")
+    coords = np.unique(rng.integers(0, 8, size=(60, 3)), axis=0)
+    feats = rng.normal(size=(len(coords), irreps.dim)).astype(np.float32)
+    st = SparseTensor.from_coords(coords, feats, (8, 8, 8), irreps, capacity=64)
+    g = jnp.asarray(rng.uniform(-0.5, 8.5, size=(40, 3)), jnp.float32)  # some outside the grid
+    valid = jnp.asarray(rng.random(40) < 0.9)
+    interp = pv.INTERPOLATIONS[method]
+    # the dense-grid lookup (default on this small grid) finds exactly the sorted search's rows
+    q = jnp.asarray(rng.integers(-1, 9, size=(100, 3)), jnp.int32)
+    assert pv.uses_dense_lookup(st.spatial_shape, st.capacity)
+    dense = pv.lookup_sites(st, q)
+    with pv.interpolation_path(lookup="sorted"):
+        np.testing.assert_array_equal(dense, pv.lookup_sites(st, q))
+
+    def value_and_grad(combine):
+        def f(x):
+            out, wsum = interp(st.with_features(x), g, valid, combine=combine)
+            return jnp.sum(jnp.cos(out)), (out, wsum)
+        (_, (out, wsum)), dx = jax.value_and_grad(f, has_aux=True)(st.features)
+        return out, wsum, dx
+
+    ref = value_and_grad("gather")
+    for combine in ("matrix", "auto"):
+        for a, b in zip(value_and_grad(combine), ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    with pv.interpolation_path(combine="gather", lookup="sorted"):
+        for a, b in zip(value_and_grad(None), ref, strict=True):
+            np.testing.assert_array_equal(a, b)  # the previous implementation, bit for bit
+    with pytest.raises(ValueError, match="combine"):
+        interp(st, g, valid, combine="nope")

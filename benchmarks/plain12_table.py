@@ -204,7 +204,7 @@ def main() -> None:
         run = eval_apply(cfg.model)
         p = variables["params"]
         r = res["variants"][v]
-        r["params_total"], r["params_backbone"] = count(p), count(p["backbone"])
+        r["params_total"], r["params_backbone"] = count(p), count(p["encoder"]["backbone"])
         r["memory_forward_xla"] = memory_bytes(run, variables, *inputs)
         t0 = time.perf_counter()
         jax.block_until_ready(run(variables, *inputs))

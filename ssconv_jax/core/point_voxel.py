@@ -25,7 +25,7 @@ import numpy as np
 
 from ssconv_jax.core.checks import as_irreps
 from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys
-from ssconv_jax.core.rulebook import uses_dense_lookup
+from ssconv_jax.core.rulebook import dense_row_lookup, uses_dense_lookup
 from ssconv_jax.core.sparse import SparseTensor
 
 __all__ = ["COMBINES", "INTERPOLATIONS", "LOOKUPS", "RGB_MEAN", "VoxelGrid", "interpolation_path",
@@ -133,19 +133,8 @@ def lookup_sites(st: SparseTensor, coords):
     shape = st.spatial_shape
     keys = encode_keys(st.coords, st.mask, shape)
     if _PATH[-1][1] == "auto" and uses_dense_lookup(shape, st.capacity):
-        return _lookup_dense(keys, coords, shape)
+        return dense_row_lookup(keys, coords, shape, -1)
     return _lookup_sorted(keys, coords, shape)
-
-
-def _lookup_dense(keys, coords, shape):
-    """:func:`lookup_sites` through a dense (X * Y * Z,) grid of rows (-1 = inactive)."""
-    X, Y, Z = shape
-    cells = X * Y * Z
-    grid = jnp.full((cells,), -1, jnp.int32)
-    grid = grid.at[keys].set(jnp.arange(keys.shape[0], dtype=jnp.int32), mode="drop")  # EMPTY_KEY drops
-    inside = jnp.all((coords >= 0) & (coords < jnp.asarray(shape)), axis=-1)
-    q = jnp.where(inside, (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2], cells)
-    return grid.at[q].get(mode="fill", fill_value=-1)
 
 
 def _lookup_sorted(keys, coords, shape):

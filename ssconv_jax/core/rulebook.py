@@ -35,6 +35,7 @@ from ssconv_jax.core.sparse import SparseTensor
 
 __all__ = [
     "Rulebook",
+    "dense_row_lookup",
     "conv_rulebook",
     "pool_rulebook",
     "build_rulebook",
@@ -273,20 +274,26 @@ def uses_dense_lookup(in_shape, n_in: int) -> bool:
     return cells <= DENSE_LOOKUP_MAX_CELLS and cells <= DENSE_LOOKUP_CELLS_PER_ROW * max(n_in, 1)
 
 
-def _lookup_dense(in_keys, out_coords, out_mask, in_shape, window, stride, pad):
-    """The neighbour table of :func:`_lookup` from a dense (X * Y * Z,) grid of input rows.
-
-    Padding rows carry EMPTY_KEY (past the grid: dropped by the scatter); queries outside the
-    grid or from padding output rows read past the end (the fill value n_in, "none")."""
-    n_in = in_keys.shape[0]
-    X, Y, Z = in_shape
+def dense_row_lookup(keys, coords, shape, none: int, valid=None):
+    """Row of each query coordinate ``coords`` (..., 3) int32 among the rows whose coordinate
+    keys are ``keys`` (n,) int32, through a dense (X * Y * Z,) grid of row indices (the lookup
+    :func:`uses_dense_lookup` selects); ``none`` where no row sits there, the query lies
+    outside ``shape`` or ``valid`` (..., bool, optional) is False. Padding rows carry EMPTY_KEY
+    (past the grid: dropped by the scatter)."""
+    X, Y, Z = shape
     cells = X * Y * Z
-    grid = jnp.full((cells,), n_in, jnp.int32)
-    grid = grid.at[in_keys].set(jnp.arange(n_in, dtype=jnp.int32), mode="drop")
+    grid = jnp.full((cells,), none, jnp.int32)
+    grid = grid.at[keys].set(jnp.arange(keys.shape[0], dtype=jnp.int32), mode="drop")
+    ok = _inside(coords, shape) if valid is None else valid & _inside(coords, shape)
+    q = jnp.where(ok, (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2], cells)
+    return grid.at[q].get(mode="fill", fill_value=none)
+
+
+def _lookup_dense(in_keys, out_coords, out_mask, in_shape, window, stride, pad):
+    """The neighbour table of :func:`_lookup` by :func:`dense_row_lookup`: queries outside the
+    grid or from padding output rows give n_in ("none")."""
     q = stride * out_coords[:, None, :] + jnp.asarray(window_offsets(window))[None] - pad
-    ok = out_mask[:, None] & _inside(q, in_shape)
-    qk = jnp.where(ok, (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2], cells)
-    return grid.at[qk].get(mode="fill", fill_value=n_in)
+    return dense_row_lookup(in_keys, q, in_shape, in_keys.shape[0], out_mask[:, None])
 
 
 def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad):

@@ -46,6 +46,8 @@ _EXPORTS = {
     "gram_schmidt": "core.rotations",
     "rotate_features": "core.rotations",
     "rotation_from_6d": "core.rotations",
+    "icp_refine": "core.registration",
+    "rigid_fit": "core.registration",
     "tensor_to_point": "core.point_voxel",
     "trilinear_interpolate": "core.point_voxel",
     "point_features": "core.point_voxel",

@@ -24,7 +24,7 @@ __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_pre
 EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which",
                     "--lost": "lost", "--protocol": "protocol", "--layout": "layout",
                     "--mask": "test_mask", "--detections": "detections",
-                    "--allow-pickle": "allow_pickle"}
+                    "--allow-pickle": "allow_pickle", "--refine": "refine"}
 #: train flags of the instance task's dataset: flag -> run-config field
 TRAIN_DATASET_OPTIONS = {"--layout": "layout", "--mask": "test_mask"}
 
@@ -129,7 +129,11 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
             continue
         if not _accepts(spec.evaluate, key):
             raise UsageError(f"{flag} does not apply to {spec.name} runs ({args.checkpoint})")
-        options[key] = names_table(value) if key == "names" else value
+        if key == "names":
+            value = names_table(value)
+        elif key == "refine":
+            value = value == "icp"
+        options[key] = value
     if args.overwrite:
         if not _accepts(spec.evaluate, "overwrite"):
             raise UsageError(f"--overwrite does not apply to {spec.name} runs ({args.checkpoint})")
@@ -205,6 +209,7 @@ def add_task_parsers(sub) -> None:
         examples="  ssconv-jax evaluate --checkpoint runs/lm --dataset path/to/lm --split test\n"
                  "  ssconv-jax evaluate --checkpoint runs/df --mask segnet   # DenseFusion LineMOD\n"
                  "  ssconv-jax evaluate --checkpoint runs/lm --lost fail   # BOP: lost = wrong\n"
+                 "  ssconv-jax evaluate --checkpoint runs/lm --refine none   # the network alone\n"
                  "  ssconv-jax evaluate --checkpoint runs/cat --split real/test --iou legacy\n")
     p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
     p.add_argument("--dataset", help="BOP / NOCS root or DenseFusion's Linemod_preprocessed "
@@ -221,6 +226,10 @@ def add_task_parsers(sub) -> None:
                    help="comma-separated object ids to score (default: all of the run)")
     p.add_argument("--n-iter", type=int, default=None,
                    help="refinement passes (instance, category; default: the run's config)")
+    p.add_argument("--refine", choices=("icp", "none"), default=None,
+                   help="instance: refine the network's poses by ICP against the object model "
+                        "(icp) or score them as they are (none, the paper's protocol; default: "
+                        "the run's config, icp in the cpu demo preset)")
     p.add_argument("--iou", choices=("exact", "aabb", "legacy"), default=None,
                    help="category: 3D IoU of the main table (default exact; the legacy value is "
                         "always printed too)")

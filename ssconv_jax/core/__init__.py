@@ -12,6 +12,7 @@
 ``pool``           average pooling over a pooling rulebook
 ``point_voxel``    voxelisation of clouds and Tensor-to-Point interpolation
 ``rotations``      Gram-Schmidt, 6D rotations, pose composition, Wigner-D feature rotation
+``registration``   rigid fit (Kabsch) and trimmed ICP of a cloud onto an object model
 ``irreps``         the steerable irreps of a layer
 ``checks``         argument checks and the capacity-overflow error
 ``equivariance``   the 24 grid rotations and equivariance checks (public, for users' models)

@@ -42,6 +42,7 @@ from ssconv_jax.pipelines.instance_task import (
     make_predictor,
     pose_equivariance_error,
 )
+from ssconv_jax.pipelines.pose_refine import IcpRefine
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
 from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, object_index, trained_objects
 from ssconv_jax.pipelines.sensor_noise import SensorNoise
@@ -87,6 +88,10 @@ class InstanceRunConfig(ConfigMixin):
         capacity_margin: measured capacities are the largest occupancy times this (>= 1).
         val_fraction: held out of the train split to select the best checkpoint (in [0, 1)).
         eval_samples: validation samples scored at each evaluation (at most).
+        refine: test-time ICP of the network's poses against the object model
+            (:class:`~ssconv_jax.pipelines.pose_refine.IcpRefine`; None: the network's poses
+            as they are, the paper's protocol). Training and the validation that picks the best
+            checkpoint never use it.
     """
 
     dataset: str | None = None
@@ -107,6 +112,7 @@ class InstanceRunConfig(ConfigMixin):
     capacity_margin: float = 1.25
     val_fraction: float = 0.1
     eval_samples: int = 128
+    refine: IcpRefine | None = None
 
     def __post_init__(self):
         check_run_fields(self)
@@ -210,7 +216,8 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
                       out_dir=None, progress: bool = True, which: str = "best",
                       n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
                       overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD,
-                      layout: str | None = None, test_mask: str | None = None):
+                      layout: str | None = None, test_mask: str | None = None,
+                      refine: bool | None = None):
     """Score a trained run on a split (default: the run's dataset and test split).
 
     Writes ``results.json`` (summary + per-sample rows) and the BOP results CSV
@@ -230,6 +237,10 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     detected). ``test_mask``: DenseFusion only, "gt" or "segnet" (default: the run's
     ``test_mask``); segnet results go to a folder of their own (``<dataset>-<split>-segnet``).
     A DenseFusion dataset's objects get the LineMOD names.
+
+    ``refine``: refine the network's poses by ICP (the run's ``refine`` setting, or the default
+    :class:`~ssconv_jax.pipelines.pose_refine.IcpRefine` if the run has none); False: the
+    network's poses as they are; None (default): as the run's config says.
     """
     check_choice("lost", lost, ("exclude", "fail"))
     if layout is not None:
@@ -265,15 +276,25 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
         counts = dict(samples.counts)
     if names is None:
         names = layout_object_names(dataset, found) if dataset is not None else {}
-    pred = make_predictor(net, variables, n_iter=n_iter)
+    icp = run_refinement(config, refine)
+    pred = make_predictor(net, variables, n_iter=n_iter, refine=icp)
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
-                             progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
-                             on_empty=lost)
-    res.config.update(bop_csv=str(out_dir / csv_name), dataset_counts=counts, layout=found,
+                             n_model_points=icp.model_points if icp else 500, progress=progress,
+                             names={int(o): names.get(int(o), str(o)) for o in known}, on_empty=lost)
+    res.config.update(refine=icp.to_dict() if icp else None, bop_csv=str(out_dir / csv_name),
+                      dataset_counts=counts, layout=found,
                       masks=mask_source if found == "densefusion" else None)
     res.to_json(out_dir / RESULTS_FILE)
     res.write_bop_csv(out_dir / csv_name)
     return res
+
+
+def run_refinement(config: InstanceRunConfig, refine: bool | None) -> IcpRefine | None:
+    """The refinement an evaluation applies: ``refine`` None = the run's own setting, False =
+    none, True = the run's setting or the default :class:`IcpRefine`."""
+    if refine is None:
+        return config.refine
+    return (config.refine or IcpRefine()) if refine else None
 
 
 def layout_object_names(root, layout: str | None) -> dict[int, str]:
@@ -301,6 +322,12 @@ def describe_instance_eval(res, title: str) -> str:
                      + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in skipped.items()) + ")")
     if res.config.get("bop_csv"):
         lines.append(f"BOP results file: {res.config['bop_csv']}")
+    icp = res.config.get("refine")
+    if icp:
+        alone = res.config.get("network_alone")
+        lines.append(f"poses refined by ICP ({icp['iters']} iterations, best {icp['keep']:.0%} of "
+                     f"the matches)" + (f"; the network alone: {100 * alone:.1f} %" if alone is not None
+                                        else "; --refine none scores the network alone"))
     if tp.get("samples_per_s"):
         lines.append(f"inference: {tp['samples_per_s']:.1f} samples/s after the first batch "
                      f"(first batch incl. compilation {tp['first_batch_s']:.1f} s)")
@@ -403,13 +430,20 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
     # a rerun demo scores its own run again: replacing its own results is what it is for
     res = evaluate_instance(run_dir, dataset=test_root, progress=progress, samples=test,
                             overwrite=True)
+    if config.refine is not None:  # the network's own share, scored on the same clouds
+        net, variables, _ = load_instance_model(run_dir)
+        alone = evaluate_predictor(make_predictor(net, variables), test, batch_size=16,
+                                   n_points=config.model.encoder.n_points, progress=False)
+        res.config["network_alone"] = alone.mean_accuracy
     # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
     equi = trained_equivariance(run_dir, n_samples=16, samples=test)
     eq = {k: v for k, v in equi.items() if k != "per_rotation"}
     text = (describe_instance_eval(res, "held-out synthetic test frames") + "\n"
             f"equivariance of the trained network under the 23 non-identity grid rotations of the "
             f"input: max |R_Q - Q R| = {eq['R_abs']:.1e}, max |t_Q - Q t| = {eq['trans_mm']:.2e} mm")
-    return Report(text, {**evaluation_summary(res), "equivariance": eq}, res)
+    summary = {**evaluation_summary(res), "network_alone": res.config.get("network_alone"),
+               "refine": res.config.get("refine"), "equivariance": eq}
+    return Report(text, summary, res)
 
 
 def demo_instance(out_dir, config, *, progress: bool = True, overrides=None,

@@ -29,6 +29,7 @@ from ssconv_jax.data.synth.meshes import SYNTH_OBJECT_IDS, get_object
 from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.heads import vote_axes
 from ssconv_jax.models.instance import InstancePoseNet
+from ssconv_jax.pipelines.pose_refine import IcpRefine, refiner
 from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
 from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
 from ssconv_jax.pipelines.sensor_noise import SensorNoise, sensor_noise
@@ -117,16 +118,27 @@ def eval_apply(config: InstancePoseConfig, n_iter: int | None = None):
     return cached_eval_apply(InstancePoseNet, config, n_iter)
 
 
-def make_predictor(net: InstancePoseNet, variables, n_iter: int | None = None):
+def make_predictor(net: InstancePoseNet, variables, n_iter: int | None = None,
+                   refine: IcpRefine | None = None):
     """Jitted ``predict(batch) -> (R (B, 3, 3), t (B, 3))`` in eval mode (``batch`` of
     :func:`ssconv_jax.data.batching.collate`); raises CapacityOverflowError when a cloud did not
-    fit the network's capacities."""
+    fit the network's capacities. With ``refine`` the network's poses are refined by ICP
+    against ``batch["model_points"]`` (:mod:`ssconv_jax.pipelines.pose_refine`)."""
     object_ids = net.config.object_ids
     run = checked_predictor(eval_apply(net.config, n_iter), variables, MODEL_KEYS, ("R", "t"))
+    icp = refiner(refine) if refine is not None else None
 
     def predict(batch):
-        out = run(add_model_inputs(batch, object_ids) if "obj_index" not in batch else batch)
-        return out["R"], out["t"]
+        batch = add_model_inputs(batch, object_ids) if "obj_index" not in batch else batch
+        out = run(batch)
+        if icp is None:
+            return out["R"], out["t"]
+        if "model_points" not in batch:
+            raise ValueError("refine: ICP needs the batch's model_points (the object's model)")
+        model = jnp.asarray(batch["model_points"])
+        R, t, _, _ = icp(jnp.asarray(batch["points"]), jnp.asarray(batch["valid_points"]), model,
+                      jnp.ones(model.shape[:2], bool), out["R"], out["t"])
+        return np.asarray(R), np.asarray(t)
 
     return predict
 

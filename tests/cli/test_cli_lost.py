@@ -1,5 +1,6 @@
-"""``ssconv-jax evaluate --lost exclude|fail``: the flag reaches the task's evaluate, is refused
-for tasks without lost detections, and the instance task takes it (no network is built)."""
+"""``ssconv-jax evaluate --lost exclude|fail`` and ``--refine icp|none``: the flags reach the
+task's evaluate, are refused for tasks without them, and the instance task takes them (no
+network is built)."""
 
 import inspect
 import json
@@ -51,3 +52,21 @@ def test_instance_evaluate_takes_lost_and_checks_it_first(tmp_path):
     assert params["lost"].default == "exclude"
     with pytest.raises(ValueError, match="lost"):  # before the (absent) run is opened
         evaluate_instance(tmp_path / "no_run", lost="drop")
+
+
+def test_refine_flag_reaches_evaluate_as_a_switch(monkeypatch, tmp_path, capsys):
+    calls = []
+
+    def evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True,
+                 refine=None):
+        calls.append(refine)
+        return Report("toy table", {})
+
+    run = toy_run(monkeypatch, tmp_path, evaluate)
+    for flags in (["--refine", "none"], ["--refine", "icp"], []):
+        assert main(["evaluate", "--checkpoint", run, *flags]) == 0
+    assert calls == [False, True, None]  # not given: the run's own setting
+    assert main(["evaluate", "--checkpoint", run, "--refine", "yes"]) == 2
+    assert "--refine" in capsys.readouterr().err
+    assert inspect.signature(registry.get_task("instance").evaluate).parameters["refine"].default is None
+    assert "refine" not in inspect.signature(registry.get_task("category").evaluate).parameters

@@ -19,10 +19,13 @@ from ssconv_jax.metrics.instance_eval import bop_csv_name
 from ssconv_jax.pipelines.instance_run import (
     BOP_METHOD,
     InstanceRunConfig,
+    describe_instance_eval,
+    evaluate_instance,
     predict_instance,
     train_instance,
 )
 from ssconv_jax.pipelines.instance_task import InstanceBatches, dataset_object_names, vote_loss
+from ssconv_jax.pipelines.pose_refine import IcpRefine
 from ssconv_jax.pipelines.registry import get_task
 from ssconv_jax.pipelines.run_config import apply_overrides
 from ssconv_jax.pipelines.scaffold import augment
@@ -191,6 +194,25 @@ def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign)
     assert (test_dir / "results.json").read_text() == before  # another split: not overwritten
     with pytest.raises(ValueError, match="objects"):
         spec.evaluate(run_dir, objects=(5,), which="latest", progress=False)
+
+
+def test_evaluate_refines_by_icp_when_asked_and_says_so(runs, foreign, tmp_path):
+    """refine=True: the network's poses refined by ICP (the setting is recorded and printed);
+    False: exactly the network's poses; the run's own setting (none here) by default."""
+    run_dir = runs["full"]
+    kw = dict(dataset=str(foreign), split="test", which="latest", progress=False, batch_size=1)
+    plain = evaluate_instance(run_dir, out_dir=tmp_path / "plain", refine=False, **kw)
+    default = evaluate_instance(run_dir, out_dir=tmp_path / "default", **kw)
+    icp = evaluate_instance(run_dir, out_dir=tmp_path / "icp", refine=True, **kw)
+    assert plain.config["refine"] is None and default.config["refine"] is None
+    assert icp.config["refine"] == IcpRefine().to_dict()
+    assert "refined by ICP" in describe_instance_eval(icp, "t")
+    assert "refined by ICP" not in describe_instance_eval(plain, "t")
+    for a, b in zip(plain.rows, default.rows, strict=True):
+        np.testing.assert_array_equal(a["R"], b["R"])
+    moved = [np.abs(np.asarray(a["t"]) - np.asarray(b["t"])).max()
+             for a, b in zip(plain.rows, icp.rows, strict=True)]
+    assert max(moved) > 1e-4  # ICP moved some pose (a 4-step network is far from the surface)
 
 
 def test_evaluate_counts_lost_detections(runs, foreign, tmp_path):

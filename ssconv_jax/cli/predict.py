@@ -18,9 +18,9 @@ __all__ = ["add_predict_parser", "run_predict_cmd"]
 
 #: the flags of the one-object mode and of the many-objects mode (a mix is refused)
 _ONE = ("cloud", "depth", "mask", "rgb", "camera", "obj_id", "mask_value")
-_MANY = ("dataset", "split", "frames", "viz", "models", "objects", "batch_size", "init")
+_MANY = ("dataset", "split", "frames", "viz", "models", "objects", "batch_size", "init", "refine")
 #: the many-objects flags a tracked sequence does not take
-_NOT_TRACKING = ("dataset", "split", "models", "objects", "batch_size", "n_iter")
+_NOT_TRACKING = ("dataset", "split", "models", "objects", "batch_size", "n_iter", "refine")
 
 
 #: ``--checkpoint demo``: the weights of ``ssconv-jax demo`` (instance, preset cpu) that ship
@@ -62,11 +62,18 @@ def _predict_many(spec, args) -> int:
                          "a split or folder")
     if not args.out:
         raise UsageError("--out: give the folder for the BOP CSV and poses.json")
+    from ssconv_jax.cli.tasks import accepts
+
+    extra = {}
+    if args.refine is not None:
+        if not accepts(spec.predict_many, "refine"):
+            raise UsageError(f"--refine does not apply to {spec.name} runs ({args.checkpoint})")
+        extra["refine"] = args.refine == "icp"
     report = spec.predict_many(args.checkpoint, dataset=args.dataset, split=args.split,
                                frames=args.frames, out_dir=args.out, objects=args.objects,
                                batch_size=args.batch_size or 16, n_iter=args.n_iter,
                                which=args.which or "best", viz_dir=args.viz, models=args.models,
-                               progress=not args.quiet, overwrite=args.overwrite)
+                               progress=not args.quiet, overwrite=args.overwrite, **extra)
     print(report.text)
     return 0
 
@@ -180,8 +187,11 @@ def add_predict_parser(sub) -> argparse.ArgumentParser:
                       help="objects per network call, one compiled shape (default 16)")
     many.add_argument("--viz", metavar="DIR", help="write overlay PNGs into DIR")
     many.add_argument("--models", metavar="DIR",
-                      help="BOP models folder (obj_<id:06d>.ply, mm) for --viz (default: the "
-                           "dataset's, else the run's dataset's)")
+                      help="BOP models folder (obj_<id:06d>.ply, mm) for --viz and ICP (default: "
+                           "the dataset's, else the run's dataset's)")
+    many.add_argument("--refine", choices=("icp", "none"), default=None,
+                      help="instance: refine the network's poses by ICP against the --models "
+                           "meshes, or not (default: the run's config)")
     many.add_argument("--overwrite", action="store_true",
                       help="replace the CSV / poses.json of an earlier call in --out")
     many.add_argument("--init", metavar="POSE_JSON",

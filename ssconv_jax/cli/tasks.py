@@ -17,7 +17,7 @@ from ssconv_jax.cli.args import add_command, add_quiet, add_set, add_task, objec
 from ssconv_jax.cli.errors import UsageError
 
 __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_preset", "run_demo_cmd",
-           "names_table", "run_evaluate_cmd", "run_spec", "run_train_cmd",
+           "accepts", "names_table", "run_evaluate_cmd", "run_spec", "run_train_cmd",
            "task_spec"]
 
 #: evaluate flags that only some tasks take: flag -> keyword of the task's ``evaluate``.
@@ -65,7 +65,8 @@ def _with_fields(config, **values):
     return type(config).from_dict({**config.to_dict(), **values})
 
 
-def _accepts(fn, name: str) -> bool:
+def accepts(fn, name: str) -> bool:
+    """Whether ``fn`` takes the keyword ``name`` (or any keyword)."""
     params = inspect.signature(fn).parameters.values()
     return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
 
@@ -127,7 +128,7 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None:  # not given: the task's default
             continue
-        if not _accepts(spec.evaluate, key):
+        if not accepts(spec.evaluate, key):
             raise UsageError(f"{flag} does not apply to {spec.name} runs ({args.checkpoint})")
         if key == "names":
             value = names_table(value)
@@ -135,7 +136,7 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
             value = value == "icp"
         options[key] = value
     if args.overwrite:
-        if not _accepts(spec.evaluate, "overwrite"):
+        if not accepts(spec.evaluate, "overwrite"):
             raise UsageError(f"--overwrite does not apply to {spec.name} runs ({args.checkpoint})")
         options["overwrite"] = True
     report = spec.evaluate(args.checkpoint, dataset=args.dataset, split=args.split,

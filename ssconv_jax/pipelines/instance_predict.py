@@ -9,7 +9,9 @@ masks (:mod:`ssconv_jax.data.io.frames`), no ground truth needed, in one compile
                                      frames: dataset = the folder's name, split "frames")
     poses.json                       {"summary", "rows": one per detection: scene_id, im_id,
                                      obj_id, gt_id, predicted, R, t_m, R1, t1_m, n_points_in,
-                                     n_points_dropped, time_s, [R_gt, t_gt_m]}
+                                     n_points_dropped, time_s, [R_gt, t_gt_m], and with ICP
+                                     (the run's ``refine``): R_net, t_net_m (the network's
+                                     pose) and icp_accepted}
     viz_dir/<scene>_<im>.png         with ``viz_dir``: per image, every object drawn
                                      (:func:`ssconv_jax.data.synth.overlay.overlay_pose`)
 
@@ -28,16 +30,18 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from ssconv_jax.common.jsonio import write_json
+from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.io.frames import Detection, frame_detections
 from ssconv_jax.data.readers.bop import BopDataset, dataset_name, read_image
 from ssconv_jax.data.sample import EmptySampleError
 from ssconv_jax.data.synth.overlay import overlay_pose, read_mesh_m
 from ssconv_jax.metrics.instance_eval import bop_csv_name
 from ssconv_jax.metrics.pose import write_bop_csv
-from ssconv_jax.pipelines.batch_predict import predict_in_batches
+from ssconv_jax.pipelines.batch_predict import detection_batch, predict_in_batches
 from ssconv_jax.pipelines.driver import Report
-from ssconv_jax.pipelines.instance_run import BOP_METHOD, load_instance_model
+from ssconv_jax.pipelines.instance_run import BOP_METHOD, load_instance_model, run_refinement
 from ssconv_jax.pipelines.instance_task import MODEL_KEYS, eval_apply
+from ssconv_jax.pipelines.pose_refine import IcpRefine, refiner
 from ssconv_jax.pipelines.scaffold import trained_objects
 
 __all__ = ["POSES_FILE", "bop_detections", "predict_detections", "predict_many_instance",
@@ -89,6 +93,42 @@ def predict_detections(config, variables, detections, *, batch_size: int = 16,
                               progress=progress, units_hint="clouds in millimetres? depth_scale?")
 
 
+def refine_rows(refine: IcpRefine, detections, rows, models_dir, n_points: int, *,
+                batch_size: int = 16, seed: int = 0) -> int:
+    """ICP of the predicted rows' poses (``R``, ``t_m``, replaced in place; the network's kept as
+    ``R_net``, ``t_net_m``; ``icp_accepted``) against the vertices of ``models_dir``'s meshes
+    (obj_<id:06d>.ply, mm). Each detection's points are the ones the network saw (the same
+    per-detection seeds); each object's model points are drawn once (SeedSequence([seed, id])).
+    Returns how many refinements were kept (the rest turned too far and were undone)."""
+    todo = [i for i, r in enumerate(rows) if r["predicted"]]
+    models = {}
+    for oid in sorted({rows[i]["obj_id"] for i in todo}):
+        path = os.path.join(models_dir, f"obj_{oid:06d}.ply")
+        if not os.path.isfile(path):
+            raise ValueError(f"models: {path} is missing (ICP needs the mesh of object {oid}; "
+                             "give --models, or --refine none)")
+        v = read_mesh_m(path)[0].astype(np.float32)
+        idx, _ = choose_indices(len(v), refine.model_points,
+                                np.random.default_rng(np.random.SeedSequence([seed, oid])))
+        models[oid] = v[idx]
+    icp, kept = refiner(refine), 0
+    for start in range(0, len(todo), batch_size):
+        ids = todo[start:start + batch_size]
+        batch = detection_batch([detections[i] for i in ids], np.zeros(len(ids), np.int32), ids,
+                                n_points, batch_size, seed)
+        pad = [ids[0]] * (batch_size - len(ids))
+        model = np.stack([models[rows[i]["obj_id"]] for i in ids + pad])
+        R0 = np.stack([rows[i]["R"] for i in ids + pad]).astype(np.float32)
+        t0 = np.stack([rows[i]["t_m"] for i in ids + pad]).astype(np.float32)
+        R, t, _, ok = (np.asarray(a) for a in icp(batch["points"], batch["valid_points"], model,
+                                                  np.ones(model.shape[:2], bool), R0, t0))
+        for j, i in enumerate(ids):
+            rows[i].update(R_net=rows[i]["R"], t_net_m=rows[i]["t_m"], R=R[j], t_m=t[j],
+                           icp_accepted=bool(ok[j]))
+            kept += bool(ok[j])
+    return kept
+
+
 def _row(d: Detection) -> dict:
     row = {"scene_id": int(d.scene_id), "im_id": int(d.im_id), "obj_id": int(d.obj_id),
            "gt_id": int(d.gt_id), "predicted": False,
@@ -133,13 +173,17 @@ def write_overlays(viz_dir, detections, rows, models_dir, progress: bool = True)
 def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, frames=None,
                           out_dir, objects=None, batch_size: int = 16, n_iter: int | None = None,
                           which: str = "best", viz_dir=None, models=None, progress: bool = True,
-                          overwrite: bool = False, method: str = BOP_METHOD) -> Report:
+                          overwrite: bool = False, method: str = BOP_METHOD,
+                          refine: bool | None = None) -> Report:
     """Poses of every object of a BOP split (``dataset`` root + ``split``, default the run's
     test split) or of a frames folder (``frames``), written into ``out_dir`` (module docstring);
     ``run_dir`` is a run folder or its exported file. Files already there are replaced only with
     ``overwrite`` (else FileExistsError before anything runs). ``viz_dir``: overlay PNGs, drawn
     with the meshes of ``models`` (a BOP ``models/`` folder; default: the dataset's, else the
-    run's dataset's). Returns a Report (text: counts, files, timing; summary; result: rows)."""
+    run's dataset's). ``refine``: ICP of the network's poses against those meshes (None: as the
+    run's config says; True / False: on / off; see
+    :func:`~ssconv_jax.pipelines.instance_run.run_refinement`). Returns a Report (text: counts,
+    files, timing; summary; result: rows)."""
     if (dataset is None) == (frames is None):
         raise ValueError("give dataset (a BOP root, with split) or frames (a folder), not both")
     _, variables, config = load_instance_model(run_dir, which)
@@ -155,7 +199,8 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
     if existing and not overwrite:
         raise FileExistsError(f"{existing[0]} exists; pass overwrite=True (--overwrite) or another "
                               "out_dir (--out)")
-    models_dir = _models_dir(models, dataset, config) if viz_dir is not None else None
+    icp = run_refinement(config, refine)
+    models_dir = _models_dir(models, dataset, config) if viz_dir is not None or icp else None
     t0 = time.perf_counter()
     dets = (frame_detections(frames, want) if frames is not None
             else bop_detections(dataset, split, want, config.mask, progress))
@@ -165,6 +210,8 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
     res = predict_detections(config, variables, dets, batch_size=batch_size, n_iter=n_iter,
                              progress=progress)
     rows = res["rows"]
+    kept = (refine_rows(icp, dets, rows, models_dir, config.model.encoder.n_points,
+                        batch_size=batch_size) if icp else None)
     out_dir.mkdir(parents=True, exist_ok=True)
     per_image: dict[tuple, float] = {}
     for r in rows:
@@ -181,7 +228,8 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
                "n_images": len({(r["scene_id"], r["im_id"]) for r in rows}), "n_lost": n_lost,
                "batch_size": int(batch_size), "compilations": res["compilations"],
                "first_batch_s": res["first_batch_s"], "predict_s": res["predict_s"],
-               "bop_csv": os.fspath(out_dir / csv_name), "checkpoint": os.fspath(run_dir)}
+               "bop_csv": os.fspath(out_dir / csv_name), "checkpoint": os.fspath(run_dir),
+               "refine": icp.to_dict() if icp else None, "icp_accepted": kept}
     overlays = []
     if viz_dir is not None:
         overlays = write_overlays(viz_dir, dets, rows, models_dir, progress)
@@ -193,14 +241,19 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
              f"{lost}: {res['predict_s']:.1f} s in batches of {batch_size} (first batch incl. "
              f"compilation {res['first_batch_s'] or 0:.1f} s; {res['compilations']} compilation(s))",
              f"BOP results file: {out_dir / csv_name}", f"poses: {out_dir / POSES_FILE}"]
+    if icp:
+        lines.append(f"poses refined by ICP against {models_dir}: {kept} of "
+                     f"{len(rows) - n_lost} kept (the rest turned more than "
+                     f"{icp.max_rotation_deg:g} deg and were undone); the network's poses are "
+                     "R_net / t_net_m in poses.json")
     if viz_dir is not None:
         lines.append(f"overlays: {len(overlays)} images in {viz_dir}")
     return Report("\n".join(lines), summary, rows)
 
 
 def _models_dir(models, dataset, config) -> str:
-    """Where the overlay meshes are: ``models``, else ``<dataset>/models``, else the run's
-    dataset's; ValueError naming --models when there is none."""
+    """Where the meshes (overlays, ICP) are: ``models``, else ``<dataset>/models``, else the
+    run's dataset's; ValueError naming --models when there is none."""
     if models is not None:
         if not os.path.isdir(models):
             raise ValueError(f"models: {models} is not a folder")
@@ -208,5 +261,6 @@ def _models_dir(models, dataset, config) -> str:
     for root in (dataset, config.dataset):
         if root is not None and os.path.isdir(os.path.join(root, "models")):
             return os.path.join(root, "models")
-    raise ValueError("models: overlays need the object meshes (obj_<id:06d>.ply in mm) and "
-                     "neither the data nor the run's dataset has a models/ folder; give it (--models)")
+    raise ValueError("models: overlays and ICP (the run's refine) need the object meshes "
+                     "(obj_<id:06d>.ply in mm) and neither the data nor the run's dataset has a "
+                     "models/ folder; give it (--models), or --refine none")

@@ -180,3 +180,30 @@ def test_predict_refuses_mixed_modes(run, cli_dataset, tmp_path, capsys):
     assert main(["predict", "--checkpoint", str(run), "--cloud", "c.npy", "--viz", "v"]) == 2
     assert "--viz does not go with --cloud" in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+def test_predict_refine_icp_keeps_the_network_pose_and_needs_meshes(split_run, run, cli_dataset,
+                                                                     tmp_path, capsys):
+    """--refine icp: every row keeps the network's pose (R_net, t_net_m, equal to the unrefined
+    call's) beside the refined one; the meshes come from the dataset, and a missing mesh is a
+    clear error (exit 2) before anything is written."""
+    out = tmp_path / "icp"
+    assert _predict(run, out, "--dataset", cli_dataset, "--split", "train", "--refine", "icp") == 0
+    doc = _poses(out)
+    assert doc["summary"]["refine"]["iters"] > 0 and doc["summary"]["icp_accepted"] is not None
+    plain = _poses(split_run["out"])["rows"]
+    for r, p in zip(doc["rows"], plain, strict=True):
+        np.testing.assert_array_equal(r["R_net"], p["R"])
+        np.testing.assert_array_equal(r["t_net_m"], p["t_m"])
+        R = np.asarray(r["R"])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
+        assert r["icp_accepted"] or np.array_equal(r["R"], r["R_net"])
+    assert any(not np.array_equal(r["t_m"], r["t_net_m"]) for r in doc["rows"])
+    empty = tmp_path / "no_meshes"
+    empty.mkdir()
+    capsys.readouterr()
+    assert _predict(run, tmp_path / "x", "--dataset", cli_dataset, "--split", "train", "--refine",
+                    "icp", "--models", empty) == 2
+    err = capsys.readouterr().err
+    assert "ICP needs the mesh" in err and "--refine none" in err
+    assert not (tmp_path / "x").exists()

@@ -94,3 +94,17 @@ def test_adding_a_backbone_guide_runs():
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "24 grid rotations: max relative error" in proc.stdout
     assert "R (2, 3, 3) t (2, 3) overflow [False False]" in proc.stdout
+
+
+def test_the_readmes_example_run_config_loads():
+    """The README's YAML example is a valid instance run config (keys and values checked by
+    the config loader), so it cannot drift from the code."""
+    import yaml
+
+    from ssconv_jax.pipelines.instance_run import InstanceRunConfig
+
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```yaml\n(.*?)```", text, re.S)
+    assert len(blocks) == 1, len(blocks)
+    cfg = InstanceRunConfig.from_dict(yaml.safe_load(blocks[0]))
+    assert cfg.train.decay_steps == 3000 and cfg.refine is None

@@ -329,8 +329,10 @@ def describe_instance_eval(res, title: str) -> str:
                      f"the matches)" + (f"; the network alone: {100 * alone:.1f} %" if alone is not None
                                         else "; --refine none scores the network alone"))
     if tp.get("samples_per_s"):
+        alone = res.config.get("network_alone_samples_per_s")
         lines.append(f"inference: {tp['samples_per_s']:.1f} samples/s after the first batch "
-                     f"(first batch incl. compilation {tp['first_batch_s']:.1f} s)")
+                     f"(first batch incl. compilation {tp['first_batch_s']:.1f} s)"
+                     + (f"; the network alone: {alone:.1f} samples/s" if alone else ""))
     return "\n".join(lines)
 
 
@@ -435,6 +437,7 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
         alone = evaluate_predictor(make_predictor(net, variables), test, batch_size=16,
                                    n_points=config.model.encoder.n_points, progress=False)
         res.config["network_alone"] = alone.mean_accuracy
+        res.config["network_alone_samples_per_s"] = alone.throughput.get("samples_per_s")
     # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
     equi = trained_equivariance(run_dir, n_samples=16, samples=test)
     eq = {k: v for k, v in equi.items() if k != "per_rotation"}

@@ -49,6 +49,7 @@ from trimesh.transformations import random_rotation_matrix, rotation_matrix  # n
 
 import ssconv_jax as ss  # noqa: E402
 from ssconv_jax.core.conv import DEFAULT_DATAFLOW  # noqa: E402
+from ssconv_jax.core.rulebook import build_policy  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 VOXEL = 0.005  # metres
@@ -140,27 +141,30 @@ def flat(objs, feats, grid, irreps) -> ss.SparseTensor:
 
 
 # --------------------------------------------------------------------------------- timing
+def timed(calls, repeats=5, warmup=1):
+    """{name: call} (a blocking call without arguments) timed round-robin, one call of each per
+    round after ``warmup`` rounds (compile), so that load changes hit all alike: per name the
+    median / min seconds."""
+    for _ in range(warmup):
+        for call in calls.values():
+            call()
+    ts = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            t = time.perf_counter()
+            call()
+            ts[name].append(time.perf_counter() - t)
+    return {name: {"median_s": float(np.median(v)), "min_s": float(np.min(v)), "repeats": repeats}
+            for name, v in ts.items()}
+
+
 def bench(fn, *args, repeats=5, warmup=1):
     """Median / min seconds of fn(*args) (blocked) after ``warmup`` calls (compile)."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "repeats": repeats}
+    return timed({"": lambda: jax.block_until_ready(fn(*args))}, repeats, warmup)[""]
 
 
 def torch_bench(fn, repeats=5, warmup=1):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "repeats": repeats}
+    return timed({"": fn}, repeats, warmup)[""]
 
 
 def matmul_gflops(repeats: int) -> dict:
@@ -317,12 +321,23 @@ def run_layer(mults, objs, args, rng, res) -> dict:
         out["ours"][f"{layout}/with_rulebook"] = t2
         log(f"  ours {layout:7s} rulebook build {t['median_s'] * 1e3:8.1f} ms; conv incl. rulebook "
             f"({best_df}) {t2['median_s'] * 1e3:8.1f} ms")
-    # the untuned default, rulebook included: sparse_conv(st, K) as a user first writes it
+    # the untuned default, rulebook included: sparse_conv(st, K) as a user first writes it; A/B
+    # against the previous rulebook build (every sample vmapped, lists merged in the conv),
+    # timed interleaved (one call of each per round) so that load changes hit both alike
     g = jax.jit(lambda s, k: ss.sparse_conv(s, k).features)
-    for layout, st in (("flat", st_f), ("stacked", st_b)):
-        t = bench(g, st, K, repeats=reps)
-        out["ours"][f"{layout}/default"] = t
-        log(f"  ours {layout:7s} sparse_conv(st, K) default, incl. rulebook {t['median_s'] * 1e3:8.1f} ms")
+    with build_policy("vmapped"):
+        g_old = jax.jit(lambda s, k: ss.sparse_conv(s, k).features)
+        ys_old = {lay: np.asarray(g_old(st, K)) for lay, st in (("flat", st_f), ("stacked", st_b))}
+    runs = {f"{lay}/{key}": (lambda fn=fn, st=st: jax.block_until_ready(fn(st, K)))
+            for key, fn in (("default", g), ("default_vmapped_build", g_old))
+            for lay, st in (("flat", st_f), ("stacked", st_b))}
+    for key, t in timed(runs, repeats=reps).items():
+        out["ours"][key] = t
+        log(f"  ours {key:30s} sparse_conv(st, K), incl. rulebook {t['median_s'] * 1e3:8.1f} ms")
+    out["vmapped_build_max_abs_diff"] = {
+        lay: float(np.abs(np.asarray(g(st, K)) - ys_old[lay]).max())
+        for lay, st in (("flat", st_f), ("stacked", st_b))}
+    log(f"  default vs the vmapped build: max |diff| {out['vmapped_build_max_abs_diff']}")
     y = np.asarray(g(st_b, K))
     out["default_equals_reference"] = bool(np.array_equal(
         np.concatenate([y[b, : len(c)] for b, c in enumerate(objs)]), ref))
@@ -435,7 +450,8 @@ def summarise(res) -> list[str]:
     lines.append(hdr)
     summary = []
     defaults = [f"{'ch':>5s} {'flat default':>12s} {'stacked default':>14s} {'spconv uncached':>14s} "
-                f"{'flat/spc':>10s} {'stacked/spc':>13s} {'stacked/flat':>15s}"]
+                f"{'flat/spc':>10s} {'stacked/spc':>13s} {'stacked/flat':>15s} "
+                f"{'vmapped build: flat':>20s} {'stacked':>8s} {'stacked/flat':>13s}"]
     for L in res["layers"]:
         ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
         bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
@@ -452,14 +468,20 @@ def summarise(res) -> list[str]:
         d_flat = L["ours"]["flat/default"]["median_s"]
         d_stk = L["ours"]["stacked/default"]["median_s"]
         sp_unc = L.get("spconv", {}).get("uncached", {}).get("median_s", float("nan"))
+        o_flat = L["ours"].get("flat/default_vmapped_build", {}).get("median_s", float("nan"))
+        o_stk = L["ours"].get("stacked/default_vmapped_build", {}).get("median_s", float("nan"))
         defaults.append(f"{L['channels']:5d} {d_flat * 1e3:10.0f}ms {d_stk * 1e3:12.0f}ms "
                         f"{sp_unc * 1e3:12.0f}ms {d_flat / sp_unc:10.2f} {d_stk / sp_unc:13.2f} "
-                        f"{d_stk / d_flat:15.2f}")
+                        f"{d_stk / d_flat:15.2f} {o_flat * 1e3:18.0f}ms {o_stk * 1e3:6.0f}ms "
+                        f"{o_stk / o_flat:13.2f}")
         row = {"channels": L["channels"], "best": bk, "default_flat_s": d_flat,
                "default_stacked_s": d_stk, "spconv_uncached_s": sp_unc,
                "default_flat_over_spconv_uncached": d_flat / sp_unc,
                "default_stacked_over_spconv_uncached": d_stk / sp_unc,
-               "default_stacked_over_flat": d_stk / d_flat, "ours_s": t, "gflops": gf, "pct_matmul": gf / mm,
+               "default_stacked_over_flat": d_stk / d_flat,
+               "vmapped_build_flat_s": o_flat, "vmapped_build_stacked_s": o_stk,
+               "vmapped_build_stacked_over_flat": o_stk / o_flat, "ours_s": t, "gflops": gf,
+               "pct_matmul": gf / mm,
                "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
                "spconv_s": sp, "spconv_rulebook_s": sprb, "x_st_conv": st / t, "x_e3nn": e3 / t,
                "ours_over_spconv": t / sp, "rulebook_over_spconv": rb / sprb,
@@ -477,54 +499,6 @@ def summarise(res) -> list[str]:
     lines += ["", "untuned default sparse_conv(st, K), rulebook included, vs spconv uncached "
               "(its rulebook included):", *defaults]
     return lines
-
-
-def plot(res, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5))
-    ax = axes[0]
-    labels, width = [], 0.8 / max(1, len(res["layers"]))
-    for i, L in enumerate(res["layers"]):
-        items = {k: v["median_s"] for k, v in L["ours"].items()}
-        items["ST-Conv (scaled)"] = L["st_conv"]["scaled_median_s"]
-        if "scaled_median_s" in L.get("e3nn", {}):
-            items["e3nn voxel (scaled)"] = L["e3nn"]["scaled_median_s"]
-        if "cached" in L.get("spconv", {}):
-            items["spconv cached"] = L["spconv"]["cached"]["median_s"]
-            items["spconv rulebook"] = L["spconv"]["rulebook_median_s"]
-        labels = list(items)
-        ax.barh(np.arange(len(items)) + i * width, list(items.values()), width,
-                label=f"{L['channels']} ch")
-    ax.set_yticks(np.arange(len(labels)) + width / 2, labels, fontsize=7)
-    ax.set_xscale("log")
-    ax.set_xlabel("seconds (median)")
-    ax.set_title(f"one SS-Conv layer, batch {res['config']['batch']}")
-    ax.legend()
-    if "sweep_sites" in res:
-        ax = axes[1]
-        s = [r["sites"] for r in res["sweep_sites"]]
-        ax.plot(s, [r["conv_median_s"] for r in res["sweep_sites"]], "o-", label="conv (cached rulebook)")
-        ax.plot(s, [r["rulebook_median_s"] for r in res["sweep_sites"]], "s-", label="rulebook build")
-        ax.set_xlabel("active sites (total)")
-        ax.set_ylabel("seconds")
-        ax.set_title("time vs active sites (64 ch)")
-        ax.legend()
-    if "sweep_grid" in res:
-        ax = axes[2]
-        g = [r["grid"] for r in res["sweep_grid"]]
-        ax.plot(g, [r["conv_median_s"] for r in res["sweep_grid"]], "o-", label="conv")
-        ax.plot(g, [r["rulebook_median_s"] for r in res["sweep_grid"]], "s-", label="rulebook")
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(g, [f"{x}^3" for x in g])
-        ax.set_ylim(bottom=0)
-        ax.set_title(f"time vs grid size ({res['sweep_grid'][0]['sites']} sites)")
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
 
 
 def main(argv=None):
@@ -577,8 +551,11 @@ def main(argv=None):
     res["matmul"] = matmul_gflops(args.repeats)
     for k, v in res["matmul"].items():
         log(f"  matmul {k}: {v['gflops']:.1f} GFLOP/s")
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
     for m in args.mults.split(","):
         run_layer((int(m),) * 4, objs, args, rng, res)
+        with open(args.out, "w") as fh:  # each finished layer survives a killed run
+            json.dump(res, fh, indent=1, default=float)
     if not args.no_sweeps:
         sweep_sites(pool, args, rng, res)
         sweep_grid(pool, args, rng, res)
@@ -589,6 +566,8 @@ def main(argv=None):
     with open(args.out, "w") as fh:
         json.dump(res, fh, indent=1, default=float)
     png = os.path.splitext(args.out)[0] + ".png"
+    from conv_layer_plot import plot  # matplotlib only here
+
     plot(res, png)
     log(f"\nwrote {args.out} and {png} in {res['total_runtime_s']:.0f} s")
 

@@ -6,7 +6,8 @@ Dataflows (same result; pick with ``dataflow=``):
   that offset's (C_in, C_out) slice, one sorted scatter-add into the output rows, in chunks up
   to the offset's measured pair count (``pair_conv.py``: padding costs at most one chunk, whose
   size follows the list length and channels, ``pair_conv.chunk_rows``; a stacked batch is
-  folded into the rows). Submanifold rulebooks do the centre offset as a plain
+  folded into the rows, and a rulebook built folded (``Rulebook.folded``) already holds one
+  list per offset over the folded rows). Submanifold rulebooks do the centre offset as a plain
   matmul (no gather, no scatter).
 - ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
@@ -24,6 +25,7 @@ Measured choices live in ``benchmarks/conv_layer.py``.
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -117,10 +119,42 @@ def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT
                            current_chunking() if chunk is None else chunk)
 
 
+def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
+    """A rulebook built with the batch folded (``Rulebook.folded``): features (..., n_in, C_in)
+    as (B * n_in, C_in) rows, through the lists over the folded rows as built (no merge)."""
+    batch, n_in = features.shape[:-2], features.shape[-2]
+    if batch != rulebook.counts.shape[:-1] or math.prod(batch) != rulebook.folded:
+        raise ValueError(f"features has batch shape {batch}; the rulebook's pair lists fold a "
+                         f"batch of {rulebook.folded} samples (it cannot be sliced or vmapped "
+                         "per sample): pass the whole batch, or build the rulebook under "
+                         "rulebook.build_policy('vmapped')")
+    if dataflow == "table":
+        flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[len(batch):]), rulebook)
+        out = _table_batched(features.reshape(-1, n_in, features.shape[-1]), flat, kernel)
+        return out.reshape(*batch, n_in, -1)
+    features, kernel = _check(features, rulebook, kernel)
+    W, B, P = rulebook.num_offsets, int(math.prod(batch)), rulebook.pair_capacity
+    rows = features.reshape(B * n_in, -1)
+    ins, outs = rulebook.in_idx.reshape(W, B * P), rulebook.out_idx.reshape(W, B * P)
+    counts = jnp.sum(rulebook.counts.reshape(B, W), axis=0)
+    if dataflow == "gather_scatter":
+        out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
+                        chunk=chunk)
+    elif dataflow == "segment_sum":
+        y = jnp.einsum("opc,ocd->opd", _gather(rows, ins), kernel).reshape(-1, kernel.shape[-1])
+        out = jax.ops.segment_sum(y, outs.reshape(-1), num_segments=B * n_in + 1)[:B * n_in]
+        out = out + rows @ kernel[W // 2]
+    else:
+        raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
+    return jnp.where(rulebook.out_mask[..., None], out.reshape(*batch, n_in, -1), 0)
+
+
 @functools.partial(jax.jit, static_argnames=("dataflow", "chunk"))
 def _apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
     if dataflow == AUTO_DATAFLOW:
         dataflow = AUTO_DATAFLOWS["submanifold" if rulebook.submanifold else "dilating"]
+    if rulebook.folded:
+        return _apply_folded(features, rulebook, kernel, dataflow, chunk)
     if features.ndim > 3:  # several batch axes: vmap down to one
         return jax.vmap(lambda f, rb: _apply_rulebook(f, rb, kernel, dataflow, chunk))(
             features, rulebook)

@@ -6,10 +6,11 @@ padding rows carry ``EMPTY_KEY``, which sorts after every real key and matches n
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["EMPTY_KEY", "decode_keys", "encode_keys", "unique_sorted_keys"]
+__all__ = ["EMPTY_KEY", "decode_keys", "encode_keys", "prefix_count", "unique_sorted_keys"]
 
 EMPTY_KEY = int(np.iinfo(np.int32).max)  # key of padding rows: sorts last, matches nothing
 
@@ -34,7 +35,42 @@ def unique_sorted_keys(keys, size: int):
     ``jnp.unique(size=...)`` at the sizes of a dilating rulebook (27 x capacity keys)."""
     sk = jnp.sort(keys)
     first = jnp.concatenate([sk[:1] != EMPTY_KEY, (sk[1:] != sk[:-1]) & (sk[1:] != EMPTY_KEY)])
-    pos = jnp.cumsum(first, dtype=jnp.int32) - 1
+    pos = prefix_count(first) - 1
     pos = jnp.where(first & (pos < size), pos, size)  # size = dropped (a spare slot)
     out = jnp.full((size + 1,), EMPTY_KEY, jnp.int32).at[pos].set(sk, mode="promise_in_bounds")
     return out[:size], jnp.sum(first, dtype=jnp.int32)
+
+
+#: Block length of :func:`prefix_count`'s triangular matmuls.
+PREFIX_BLOCK = 128
+
+
+def prefix_count(flags):
+    """Inclusive running count of ``flags`` (..., n) (bool or 0/1) along the last axis, int32:
+    ``jnp.cumsum(flags, axis=-1, dtype=int32)``, the same integers.
+
+    XLA:CPU lowers a cumsum to a reduce_window at ~12 ns per element (measured on (13, 104k)
+    rulebook masks, where it was half of the pair-list compaction); here blocks of
+    PREFIX_BLOCK are summed by a matmul with a triangular ones matrix and the block totals
+    recursively, ~3x faster. Exact: float32 holds every integer below 2^24, and every partial
+    sum is a count at most n. Other backends, or n >= 2^24, use ``jnp.cumsum``.
+    """
+    n = flags.shape[-1]
+    if jax.default_backend() != "cpu" or n >= 2**24 or n == 0:
+        return jnp.cumsum(flags, axis=-1, dtype=jnp.int32)
+    return _cumsum_f32(flags.astype(jnp.float32)).astype(jnp.int32)
+
+
+def _cumsum_f32(x):
+    q = PREFIX_BLOCK
+    n = x.shape[-1]
+    tri = jnp.triu(jnp.ones((min(n, q),) * 2, jnp.float32))  # tri[i, j] = i <= j
+    if n <= q:
+        return jnp.matmul(x, tri, precision=jax.lax.Precision.HIGHEST)
+    m = -(-n // q)
+    lead = x.shape[:-1]
+    xb = jnp.pad(x, [(0, 0)] * len(lead) + [(0, m * q - n)]).reshape(*lead, m, q)
+    within = jnp.matmul(xb, tri, precision=jax.lax.Precision.HIGHEST)  # (..., m, q)
+    tot = within[..., -1]
+    before = _cumsum_f32(tot) - tot  # exclusive prefix of the block totals
+    return (within + before[..., None]).reshape(*lead, m * q)[..., :n]

@@ -20,7 +20,9 @@ rows; kernel gradient: gathered inputs^T @ gathered cotangent, summed over chunk
 
 A stacked batch (B, rows, C) is folded into the rows (sample b's rows start at b * rows) and its
 per-sample lists are merged per offset, so one loop covers the batch instead of a vmapped one
-whose data-dependent loops would run to the largest sample with masked updates.
+whose data-dependent loops would run to the largest sample with masked updates. (A rulebook
+built folded, ``rulebook.Rulebook.folded``, holds the merged lists already: ``conv.py`` passes
+them to :func:`pair_conv` directly.)
 """
 
 from __future__ import annotations
@@ -140,10 +142,16 @@ def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out
 
         return jax.lax.fori_loop(0, n, body, acc), None
 
-    if offsets:
-        sel = jnp.asarray(offsets, jnp.int32)  # a scan keeps compile time flat in W
-        out, _ = jax.lax.scan(step, out, (ii[sel], oi[sel], n_chunks[sel], kernel[sel]))
+    if offsets:  # a scan keeps compile time flat in W; over all W offsets with no trips for the
+        # centre, so the (W, P) lists are read in place rather than copied by a selection
+        out, _ = jax.lax.scan(step, out, (ii, oi, _trips(n_chunks, offsets), kernel))
     return out
+
+
+def _trips(n_chunks, offsets):
+    """Chunks per offset, zero for the offsets not in ``offsets`` (the submanifold centre)."""
+    listed = jnp.zeros(n_chunks.shape, bool).at[jnp.asarray(offsets, jnp.int32)].set(True)
+    return jnp.where(listed, n_chunks, 0)
 
 
 def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g, chunk):
@@ -173,8 +181,8 @@ def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g, chu
 
     if offsets:
         sel = jnp.asarray(offsets, jnp.int32)
-        d_feat, d_ks = jax.lax.scan(step, d_feat, (ii[sel], oi[sel], n_chunks[sel], kernel[sel]))
-        d_kernel = d_kernel.at[sel].set(d_ks)
+        d_feat, d_ks = jax.lax.scan(step, d_feat, (ii, oi, _trips(n_chunks, offsets), kernel))
+        d_kernel = d_kernel.at[sel].set(d_ks[sel])
     return d_feat, d_kernel
 
 

@@ -18,10 +18,24 @@ The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pai
 a static ``pair_capacity`` (valid pairs first; padding rows point past the end and are dropped),
 with the number of valid pairs per offset, which the "gather_scatter" dataflow uses as its trip
 count. Build it once per resolution level and pass it to every layer of that level.
+
+A stacked batch (B, N) of submanifold sites with B * N >= FOLD_MIN_ROWS is built *folded* (the
+default, :func:`build_policy`): the batch index goes into the key (b * cells + key) and the rows
+into one axis of B * N; the neighbour table is looked up for all rows at once, then a loop
+visits only the valid rows (in chunks of ROW_CHUNK, up to their measured number) to compact ONE
+pair list per offset over the folded rows (length B * pair_capacity) instead of one per sample:
+the padding rows of a stacked batch (on object surfaces more than half of B * N) cost no
+compaction, and the conv runs on the lists as built, with no merge
+(``Rulebook.folded``). Measured on 32 objects (104k sites in 237k rows): the stacked
+``sparse_conv`` incl. rulebook 1.2-1.6x faster than before, same bits (benchmarks/README.md).
+Smaller batches (the pose networks' levels) keep the vectorised build, whose compaction counts
+with :func:`keys.prefix_count` and scatters 1-D (~2x faster than before). The previous build
+(every sample vmapped, the original compaction) is kept as ``build_policy("vmapped")``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 
@@ -30,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.checks import raise_if_overflow
-from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, unique_sorted_keys
+from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, prefix_count, unique_sorted_keys
 from ssconv_jax.core.sparse import SparseTensor
 
 __all__ = [
@@ -39,6 +53,7 @@ __all__ = [
     "conv_rulebook",
     "pool_rulebook",
     "build_rulebook",
+    "build_policy",
     "tight_pair_capacity",
     "uses_dense_lookup",
     "window_offsets",
@@ -50,6 +65,29 @@ DENSE_LOOKUP_MAX_CELLS = 2**24  # 64 MiB of int32
 #: ... and at most this many cells per input row (filling the grid costs ~cells, the searches
 #: ~rows * log(rows) * window^2: sparse rows in a huge grid search instead).
 DENSE_LOOKUP_CELLS_PER_ROW = 256
+#: Valid rows per iteration of the folded build's loop (its padding costs at most one chunk).
+ROW_CHUNK = 4096
+#: Fewest rows (batch x capacity) a stacked batch needs to be built folded.
+FOLD_MIN_ROWS = 2 * ROW_CHUNK
+#: Build policies: "folded" (default: submanifold batches folded into one set of lists, see the
+#: module docstring) and "vmapped" (every sample on its own, the previous build, for A/B).
+BUILD_POLICIES = ("folded", "vmapped")
+_POLICY = ["folded"]
+
+
+@contextlib.contextmanager
+def build_policy(policy: str):
+    """Within the block, rulebooks are built with ``policy`` (:data:`BUILD_POLICIES`). Read
+    when :func:`build_rulebook` is called; the convolutions give the same outputs either way
+    (bit-identical on this backend where the pair lists have the same length)."""
+    if policy not in BUILD_POLICIES:
+        raise ValueError(f"policy: unknown {policy!r}; choose one of {BUILD_POLICIES}")
+    _POLICY.append(policy)
+    try:
+        yield
+    finally:
+        _POLICY.pop()
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +105,12 @@ class Rulebook:
 
     Pair lists are compacted: the ``counts[o]`` valid pairs first, valid output rows ascending
     (the "gather_scatter" dataflow visits only the chunks that hold them).
+    ``folded`` = B > 0 (stacked submanifold batches of B samples, the default build; 0: lists
+    per sample): ``in_idx`` / ``out_idx`` hold,
+    viewed as (W, B * P) (a reshape), one list per offset over the folded rows (sample b's row i
+    is b * N + i; padding B * N) with the whole batch's valid pairs first; only its reshape to
+    (B, W, P) has the batch axis, so its slices are not per-sample lists. Every other field is
+    per sample as usual.
     ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
     offset is the identity: convolutions do it as a plain matmul, and its pair list is left
     empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
@@ -87,6 +131,7 @@ class Rulebook:
     in_capacity: int = dataclasses.field(metadata=dict(static=True))
     in_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
     out_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+    folded: int = dataclasses.field(default=0, metadata=dict(static=True))
 
     @property
     def out_capacity(self) -> int:
@@ -165,21 +210,34 @@ def build_rulebook(
     out_capacity = None if submanifold else out_capacity
     static = (in_shape, int(window), int(stride), int(pad), bool(submanifold),
               None if out_capacity is None else int(out_capacity),
-              None if pair_capacity is None else int(pair_capacity))
+              None if pair_capacity is None else int(pair_capacity), _POLICY[-1],
+              int(FOLD_MIN_ROWS))
     rb = _build(jnp.asarray(coords), jnp.asarray(mask), *static)
     raise_if_overflow(rb.overflow, "rulebook")
     return rb
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7, 8))
-def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacity, pair_capacity):
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6, 7, 8, 9, 10))
+def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacity, pair_capacity,
+           policy, fold_min_rows):
     """The rulebook of one sample (coords (N, 3)) or of a stacked batch (leading axes)."""
+    n_in = coords.shape[-2]
+    batch = int(np.prod(coords.shape[:-2], dtype=np.int64))
+    cells = int(np.prod(in_shape, dtype=np.int64))
+    # a stacked batch folds (if its folded keys fit int32); one sample, or a batch of few rows
+    # (the pose networks' levels: a few thousand), keeps the vectorised build, where the loop
+    # over the valid rows would only add its fixed cost (measured ~5 % slower at 16 x 240 rows)
+    if (policy == "folded" and submanifold and coords.ndim > 2 and batch * n_in >= fold_min_rows
+            and batch * cells < EMPTY_KEY):
+        pcap = n_in if pair_capacity is None else int(pair_capacity)
+        return _build_folded(coords, mask, in_shape, window, pad, pcap)
+    fast = policy == "folded"  # "vmapped": the build exactly as before (A/B)
+
     def per_sample(f):
         for _ in range(coords.ndim - 2):
             f = jax.vmap(f)
         return f
 
-    n_in = coords.shape[-2]
     out_cap = n_in if submanifold or out_capacity is None else int(out_capacity)
     pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
     sites = functools.partial(_sites, in_shape=in_shape, window=window, stride=stride, pad=pad,
@@ -188,7 +246,8 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
     out_shape = in_shape if submanifold else tuple(_out_size(s, window, stride, pad) for s in in_shape)
     n_w = window**3
     counts = jnp.sum(neighbors < n_in, axis=-2, dtype=jnp.int32)  # (..., W)
-    compact = functools.partial(_compact, n_in=n_in, out_cap=out_cap, pcap=pcap)
+    compact = functools.partial(_compact_fast if fast else _compact, n_in=n_in, out_cap=out_cap,
+                                pcap=pcap)
     if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
         c = n_w // 2  # gets no pair list (and cannot overflow)
         first = per_sample(functools.partial(compact, offsets=tuple(range(c))))(neighbors)
@@ -250,6 +309,108 @@ def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap)
     return neighbors, in_keys, out_coords, out_mask, site_overflow
 
 
+def _compact_fast(neighbors, *, offsets, n_in, out_cap, pcap):
+    """:func:`_compact` with a matmul prefix count and a 1-D scatter of (in, out) rows (same
+    lists; ~2x faster on XLA:CPU, whose cumsum and 2-index scatters are slow)."""
+    sel = neighbors[:, jnp.asarray(offsets, jnp.int32)].T  # (n_off, cap_out)
+    found = sel < n_in
+    n_off = found.shape[0]
+    slot = prefix_count(found) - 1
+    base = (jnp.arange(n_off, dtype=jnp.int32) * (pcap + 1))[:, None]
+    idx = base + jnp.where(found & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
+    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found.shape)
+    pairs = jnp.stack([sel, rows], axis=-1).reshape(-1, 2)
+    buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_off * (pcap + 1), 2))
+    buf = buf.at[idx.reshape(-1)].set(pairs, mode="promise_in_bounds")
+    buf = buf.reshape(n_off, pcap + 1, 2)[:, :pcap]
+    return buf[..., 0], buf[..., 1]
+
+
+def _build_folded(coords, mask, in_shape, window, pad, pcap):
+    """Submanifold rulebook of one sample or a stacked batch, the batch folded (module
+    docstring): coords (..., N, 3); per-offset lists of length B * pcap over the folded rows."""
+    batch, n_in = coords.shape[:-2], coords.shape[-2]
+    B = int(np.prod(batch, dtype=np.int64))
+    N, cells, W = B * n_in, int(np.prod(in_shape, dtype=np.int64)), window**3
+    c, P = W // 2, B * pcap
+    coords = coords.astype(jnp.int32)
+    flat_coords, flat_mask = coords.reshape(N, 3), mask.reshape(N)
+    keys = encode_keys(coords, mask, in_shape)  # (..., N), EMPTY_KEY on padding
+    sample = jnp.arange(N, dtype=jnp.int32) // n_in
+    fkeys = jnp.where(flat_mask, keys.reshape(N) + sample * cells, EMPTY_KEY)
+    # the valid rows ascending (padded with N to whole chunks): the loops visit only these
+    R = max(1, min(ROW_CHUNK, N))
+    n_pad = -(-N // R) * R
+    pos = prefix_count(flat_mask) - 1
+    n_valid = jnp.sum(flat_mask, dtype=jnp.int32)
+    valid_rows = jnp.full((n_pad + 1,), N, jnp.int32).at[jnp.where(flat_mask, pos, n_pad)].set(
+        jnp.arange(N, dtype=jnp.int32), mode="promise_in_bounds")[:n_pad]
+    n_chunks = (n_valid + R - 1) // R
+    # the neighbour table of every row at once (vectorised: padding rows query nothing)
+    offsets = jnp.asarray(window_offsets(window))
+    X, Y, Z = in_shape
+    if uses_dense_lookup(in_shape, n_in) and B * cells <= DENSE_LOOKUP_MAX_CELLS:
+        grid = jnp.full((B * cells,), N, jnp.int32).at[fkeys].set(
+            jnp.arange(N, dtype=jnp.int32), mode="drop")
+        q = flat_coords[:, None] + offsets - pad  # (N, W, 3)
+        ok = _inside(q, in_shape) & flat_mask[:, None]
+        cell = sample[:, None] * cells + (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2]
+        nbf = grid.at[jnp.where(ok, cell, B * cells)].get(mode="fill", fill_value=N)
+    else:
+        order = jnp.argsort(fkeys).astype(jnp.int32)
+        nbf = _lookup(fkeys[order], order, flat_coords, flat_mask, in_shape, window, 1, pad,
+                      key_base=sample * cells)
+    table = jnp.where(nbf < N, nbf - (sample * n_in)[:, None], n_in)  # per-sample rows
+    counts = jnp.sum(table.reshape(B, n_in, W) < n_in, axis=1, dtype=jnp.int32)  # (B, W)
+
+    def lists(offs):
+        """Pair lists (len(offs), P) of these offsets: a loop over the valid rows only."""
+        n_off, cols = len(offs), jnp.asarray(offs, jnp.int32)
+        base = (jnp.arange(n_off, dtype=jnp.int32) * (P + 1))[:, None]
+        sel = table[:, cols]  # (N, n_off)
+
+        def body(k, carry):
+            buf, filled = carry
+            rows = jax.lax.dynamic_slice(valid_rows, (k * R,), (R,))
+            loc = sel.at[rows].get(mode="fill", fill_value=n_in)  # (R, n_off)
+            f = (loc < n_in).T  # (n_off, R)
+            slot = filled[:, None] + prefix_count(f) - 1
+            idx = base + jnp.where(f & (slot < P), slot, P)  # P = dropped (a spare slot)
+            ins = loc.T + ((rows // n_in) * n_in)[None, :]  # folded input rows
+            pairs = jnp.stack([ins, jnp.broadcast_to(rows, f.shape)], axis=-1)
+            buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
+            return buf, filled + jnp.sum(f, axis=1, dtype=jnp.int32)
+
+        init = (jnp.full((n_off * (P + 1), 2), N, jnp.int32), jnp.zeros((n_off,), jnp.int32))
+        buf, _ = jax.lax.fori_loop(0, n_chunks, body, init)
+        buf = buf.reshape(n_off, P + 1, 2)[:, :P]
+        return buf[..., 0], buf[..., 1]
+
+    in1, out1 = lists(tuple(range(c)))
+    # d and -d hold the same pairs with in / out swapped: with every sample's rows in key order
+    # the swapped lists' folded output rows ascend too (as in the vmapped build). Each branch
+    # writes the whole (W, P) lists at once (one pass; the centre, the identity, has none)
+    key_ordered = jnp.all(keys[..., 1:] >= keys[..., :-1])
+    empty = jnp.full((1, P), N, jnp.int32)
+
+    def mirrored():
+        return (jnp.concatenate([in1, empty, out1[::-1]]),
+                jnp.concatenate([out1, empty, in1[::-1]]))
+
+    def searched():
+        in2, out2 = lists(tuple(range(c + 1, W)))
+        return jnp.concatenate([in1, empty, in2]), jnp.concatenate([out1, empty, out2])
+
+    in_idx, out_idx = jax.lax.cond(key_ordered, mirrored, searched)
+    in_idx = in_idx.reshape(*batch, W, pcap)  # a view of (W, B * pcap), see Rulebook.folded
+    out_idx = out_idx.reshape(*batch, W, pcap)
+    counts = counts.reshape(*batch, W)
+    overflow = jnp.any(counts.at[..., c].set(0) > pcap, axis=-1)
+    return Rulebook(table.reshape(*batch, n_in, W), in_idx, out_idx, counts, coords, mask,
+                    overflow, window, 1, pad, True, n_in, in_shape, in_shape,
+                    folded=B if batch else 0)
+
+
 def _compact(neighbors, *, offsets, n_in, out_cap, pcap):
     """One sample: the pair lists (len(offsets), pcap) of these offsets, valid pairs first with
     output rows ascending (one cumsum and one scatter of (in, out) row pairs); pairs beyond pcap
@@ -296,13 +457,15 @@ def _lookup_dense(in_keys, out_coords, out_mask, in_shape, window, stride, pad):
     return dense_row_lookup(in_keys, q, in_shape, in_keys.shape[0], out_mask[:, None])
 
 
-def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad):
+def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad,
+            key_base=None):
     """Neighbour table (cap_out, window^3): input row of x_in = stride * x_out + d - pad, or n_in.
 
     The window offsets sharing (dx, dy) query ``window`` consecutive keys k0, k0 + 1, ... (z is
     the fastest axis of the key), so one binary search per (dx, dy) column finds the insertion
     point of k0 and the following keys are checked by walking forward (active keys are unique):
-    window^2 searches per output row instead of window^3.
+    window^2 searches per output row instead of window^3. ``key_base`` (cap_out,) is added to
+    each row's keys (a folded batch: b * cells).
     """
     n_in = sorted_keys.shape[0]
     X, Y, Z = in_shape
@@ -312,7 +475,9 @@ def _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, 
     z0 = q[..., 2]
     run_ok = col_ok & (z0 < Z) & (z0 + window > 0)
     # invalid runs query negative keys that match nothing (active keys are >= 0)
-    k0 = jnp.where(run_ok, (q[..., 0] * Y + q[..., 1]) * Z + z0, -window - 1).astype(jnp.int32)
+    k = (q[..., 0] * Y + q[..., 1]) * Z + z0
+    k = k if key_base is None else k + key_base[:, None]
+    k0 = jnp.where(run_ok, k, -window - 1).astype(jnp.int32)
     pos = jnp.searchsorted(sorted_keys, k0).astype(jnp.int32)  # insertion point of k0
     cols = []
     for dz in range(window):

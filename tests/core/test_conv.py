@@ -6,6 +6,7 @@ import pytest
 from helpers import CAPACITY, FULL, dense_conv, random_sparse
 
 import ssconv_jax as sj
+from ssconv_jax.core.conv import DEFAULT_DATAFLOW
 
 IRREPS_IN = "2x0e+1x1o+1x2e"  # dim 10
 IRREPS_OUT = "1x0e+1x1o+1x3o"  # dim 11
@@ -128,3 +129,50 @@ def test_bad_arguments():
         sj.sparse_conv(st, np.ones((3, 3, 3, 2, 2), np.float32), mode="full")
     with pytest.raises(ValueError, match="dataflow"):
         sj.sparse_conv(st, np.ones((3, 3, 3, 2, 2), np.float32), dataflow="magic")
+
+
+@pytest.mark.parametrize("dataflows", [
+    (DEFAULT_DATAFLOW,),
+    pytest.param(tuple(d for d in sj.DATAFLOWS if d != DEFAULT_DATAFLOW), marks=pytest.mark.slow)])
+def test_folded_stacked_batch_equals_each_sample_and_dense(monkeypatch, dataflows):
+    """A stacked batch through its folded rulebook (the default build): each sample equals its
+    own convolution and the dense lax conv (the default dataflow in the default run, the others
+    with --runslow); with the default dataflow also: the gradients equal the vmapped build's,
+    two batch axes fold too, and slicing the folded lists per sample (a vmap over the rulebook)
+    is refused with a clear error."""
+    from ssconv_jax.core import rulebook as R
+    from ssconv_jax.core.rulebook import build_policy
+
+    monkeypatch.setattr(R, "FOLD_MIN_ROWS", 0)  # fold even this small batch
+    sts, xs = zip(*[random_sparse("2x0e", density=d, seed=s) for s, d in ((7, 0.3), (8, 0.1))],
+                  strict=True)
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *sts)
+    K = np.random.default_rng(1).normal(size=(3, 3, 3, 2, 2)).astype(np.float32)
+    rb = sj.conv_rulebook(batch)
+    assert rb.folded == 2
+    for df in dataflows:
+        y = sj.sparse_conv(batch, K, rulebook=rb, dataflow=df)
+        for i, (s, x) in enumerate(zip(sts, xs, strict=True)):
+            ref = dense_conv(x, K) * (np.abs(x).sum(-1, keepdims=True) > 0)
+            np.testing.assert_allclose(y.to_dense()[i], ref, atol=2e-5)
+            np.testing.assert_allclose(y.features[i], sj.sparse_conv(s, K, dataflow=df).features,
+                                       atol=2e-6)
+    if DEFAULT_DATAFLOW not in dataflows:
+        return
+    with build_policy("vmapped"):
+        old = sj.conv_rulebook(batch)
+
+    def loss(f, k, r):
+        return jnp.sum(jnp.sin(sj.apply_rulebook(f, r, k)))
+
+    got = jax.grad(loss, argnums=(0, 1))(batch.features, K, rb)
+    want = jax.grad(loss, argnums=(0, 1))(batch.features, K, old)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)  # the same lists, merged or folded: the same bits
+    two = jax.tree.map(lambda a: jnp.stack([a, a[::-1]]), batch)  # (2, 2, capacity)
+    y2 = sj.sparse_conv(two, K).features
+    one = sj.sparse_conv(batch, K).features
+    np.testing.assert_allclose(y2[0], one, atol=2e-6)
+    np.testing.assert_allclose(y2[1], one[::-1], atol=2e-6)
+    with pytest.raises(ValueError, match="fold a batch of 2"):
+        jax.vmap(lambda f, r: sj.apply_rulebook(f, r, K))(batch.features, rb)

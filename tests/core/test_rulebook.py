@@ -136,3 +136,80 @@ def test_rows_out_of_key_order_and_the_searched_lookup(monkeypatch):
     monkeypatch.setattr(R, "DENSE_LOOKUP_MAX_CELLS", 0)
     assert not R.uses_dense_lookup(shuffled.spatial_shape, shuffled.capacity)
     np.testing.assert_array_equal(R._sites(shuffled.coords, shuffled.mask, **kw)[0], dense)
+
+
+def test_prefix_count_equals_cumsum():
+    """The matmul running count of the compactions is the integer cumsum, at lengths around its
+    block size and across the recursion (n > 128^2)."""
+    from ssconv_jax.core.keys import prefix_count
+
+    r = np.random.default_rng(0)
+    for shape in [(3, 129), (2, 20000)]:
+        flags = r.random(shape) < 0.6
+        np.testing.assert_array_equal(prefix_count(jnp.asarray(flags)), np.cumsum(flags, -1))
+
+
+def _stacked_pair(shuffle: bool):
+    """Two samples of different fill in one stacked batch; the first with rows out of key order
+    if ``shuffle`` (the mirrored lists then do not apply)."""
+    sts = [random_sparse("1x0e", density=d, seed=s)[0] for s, d in ((5, 0.25), (6, 0.1))]
+    if shuffle:
+        st = sts[0]
+        n = int(st.num_active)
+        perm = np.random.default_rng(0).permutation(n)
+        sts[0] = sj.SparseTensor.from_coords(np.asarray(st.coords)[:n][perm],
+                                             np.asarray(st.features)[:n][perm],
+                                             st.spatial_shape, capacity=st.capacity)
+    return sts, jax.tree.map(lambda *a: jnp.stack(a), *sts)
+
+
+@pytest.mark.parametrize("shuffle,dense", [(False, True), (True, False)])
+def test_folded_stacked_rulebook_equals_vmapped_build(shuffle, dense, monkeypatch):
+    """The default build of a stacked submanifold batch folds it: every per-sample field equals
+    the vmapped (previous) build's, and each offset's one list over the folded rows is exactly
+    the vmapped build's per-sample lists merged (pair_conv.merge_batch), padding included (the
+    centre, the identity, has an empty list); with
+    rows in and out of key order, by the dense-grid lookup and by the sorted-key search."""
+    from ssconv_jax.core import rulebook as R
+    from ssconv_jax.core.pair_conv import merge_batch
+
+    sts, batch = _stacked_pair(shuffle)
+    assert sj.conv_rulebook(batch).folded == 0  # a batch of few rows keeps the vectorised build
+    monkeypatch.setattr(R, "FOLD_MIN_ROWS", 0)
+    if not dense:
+        monkeypatch.setattr(R, "DENSE_LOOKUP_MAX_CELLS", 0)
+    rb = sj.conv_rulebook(batch)
+    with R.build_policy("vmapped"):
+        old = sj.conv_rulebook(batch)
+    assert rb.folded == 2 and old.folded == 0
+    for field in ("neighbors", "counts", "out_coords", "out_mask", "overflow"):
+        np.testing.assert_array_equal(getattr(rb, field), getattr(old, field), err_msg=field)
+    n, W, P = rb.in_capacity, rb.num_offsets, rb.pair_capacity
+    ins, outs, _ = merge_batch(old.in_idx, old.out_idx, old.counts, n, n)
+    listed = np.array([o for o in range(W) if o != W // 2])  # the centre (identity): no list
+    np.testing.assert_array_equal(rb.in_idx.reshape(W, 2 * P)[listed], ins[listed])
+    np.testing.assert_array_equal(rb.out_idx.reshape(W, 2 * P)[listed], outs[listed])
+    assert np.all(np.asarray(rb.in_idx.reshape(W, 2 * P)[W // 2]) == 2 * n)
+    for i, s in enumerate(sts):  # and the pairs are the brute-force ones
+        ref = _brute_pairs(s.coords, np.asarray(s.mask), s.coords, np.asarray(s.mask), 3, 1, 1)
+        nb = np.asarray(rb.neighbors[i])
+        table = {(int(p), int(o)): int(nb[p, o]) for p, o in np.argwhere(nb < n)}
+        assert table == ref
+    with pytest.raises(ValueError, match="policy"):
+        with R.build_policy("nope"):
+            pass
+
+
+def test_folded_pair_capacity_and_overflow(monkeypatch):
+    """A per-sample pair_capacity keeps its meaning in the folded build: the lists hold
+    B * pair_capacity, and a sample whose list exceeds it is flagged (an error outside jit)."""
+    from ssconv_jax.core import rulebook as R
+
+    monkeypatch.setattr(R, "FOLD_MIN_ROWS", 0)
+    _, batch = _stacked_pair(False)
+    largest = sj.tight_pair_capacity(sj.conv_rulebook(batch), multiple=1)
+    rb = sj.conv_rulebook(batch, pair_capacity=largest)
+    assert rb.folded == 2 and rb.in_idx.shape == (2, 27, largest)
+    assert not bool(np.any(rb.overflow))
+    with pytest.raises(sj.CapacityOverflowError):
+        sj.conv_rulebook(batch, pair_capacity=largest - 1)

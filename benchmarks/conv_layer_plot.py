@@ -32,23 +32,26 @@ def plot(res, path):
     ax.set_title(f"one SS-Conv layer, batch {res['config']['batch']}")
     ax.legend()
     if "sweep_sites" in res:
-        ax = axes[1]
-        s = [r["sites"] for r in res["sweep_sites"]]
-        ax.plot(s, [r["conv_median_s"] for r in res["sweep_sites"]], "o-", label="conv (cached rulebook)")
-        ax.plot(s, [r["rulebook_median_s"] for r in res["sweep_sites"]], "s-", label="rulebook build")
-        ax.set_xlabel("active sites (total)")
-        ax.set_ylabel("seconds")
-        ax.set_title("time vs active sites (64 ch)")
-        ax.legend()
+        _sweep(axes[1], res["sweep_sites"], "sites", "active sites (total)",
+               "time vs active sites (64 ch)", "conv (cached rulebook)", "rulebook build")
     if "sweep_grid" in res:
-        ax = axes[2]
+        ax = _sweep(axes[2], res["sweep_grid"], "grid", "grid size",
+                    f"time vs grid size ({res['sweep_grid'][0]['sites']} sites)", "conv", "rulebook")
         g = [r["grid"] for r in res["sweep_grid"]]
-        ax.plot(g, [r["conv_median_s"] for r in res["sweep_grid"]], "o-", label="conv")
-        ax.plot(g, [r["rulebook_median_s"] for r in res["sweep_grid"]], "s-", label="rulebook")
         ax.set_xscale("log", base=2)
         ax.set_xticks(g, [f"{x}^3" for x in g])
-        ax.set_ylim(bottom=0)
-        ax.set_title(f"time vs grid size ({res['sweep_grid'][0]['sites']} sites)")
-        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
+
+def _sweep(ax, rows, key, xlabel, title, conv_label, rulebook_label):
+    """One sweep panel: conv and rulebook medians against ``key`` of the rows."""
+    x = [r[key] for r in rows]
+    ax.plot(x, [r["conv_median_s"] for r in rows], "o-", label=conv_label)
+    ax.plot(x, [r["rulebook_median_s"] for r in rows], "s-", label=rulebook_label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("seconds")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title)
+    ax.legend()
+    return ax

@@ -14,7 +14,9 @@ load hits both alike; the load average is recorded at start and end. Every timed
 both variants starts from a copy of the same state (the old variant's trajectory) with the
 same batch and rng, so the outputs compare exactly: loss and metrics of every step, the
 parameters after it (Adam's first moments normalise tiny gradients, so parameters whose
-gradient is ~0 can differ by ~lr), and the eval forward's poses on the same variables.
+gradient is ~0 can differ by ~lr), and the eval forward's poses on the same variables (the new
+eval forward reads its kernels from ``nn.precompute_kernels``, computed once, as a predictor
+would; the old one rebuilds them from the basis at every call).
 
     python3 benchmarks/pipeline_ab.py --data /path/to/demo/data   # the demo's BOP dataset
     python3 benchmarks/pipeline_ab.py                             # plain12_table.py's data
@@ -48,14 +50,19 @@ def old_path():
     """Trace inside this block to get the implementations before issue 16's pipeline work."""
     from ssconv_jax.core.pair_conv import chunking
     from ssconv_jax.core.point_voxel import interpolation_path
+    from ssconv_jax.models.steering import steer_rotation
 
-    with chunking("fixed"), interpolation_path(combine="gather", lookup="sorted"):
+    with chunking("fixed"), interpolation_path(combine="gather", lookup="sorted"), \
+            steer_rotation("einsum"):
         yield
 
 
-#: What ``old_path`` selects (for the JSON).
+#: What ``old_path`` selects (for the JSON). The eval forward of "new" also reads its kernels
+#: from ``nn.precompute_kernels`` (computed once, as a predictor does); "old" rebuilds them.
 OLD_PATH = {"core.pair_conv.chunking": "fixed: CHUNK_ROWS (4096) pairs per chunk for every list",
-            "core.point_voxel.interpolation_path": "combine='gather', lookup='sorted'"}
+            "core.point_voxel.interpolation_path": "combine='gather', lookup='sorted'",
+            "models.steering.steer_rotation": "einsum (rotate_features) in eval mode too",
+            "eval kernels": "rebuilt from the basis at every call (new: nn.precompute_kernels)"}
 
 
 def _maxdiff(a, b) -> float:
@@ -145,13 +152,22 @@ def main() -> None:
         param_diff = max(param_diff, _maxdiff(outs["old"].params, outs["new"].params))
         ref = outs["old"]
     states["old"] = ref
-    # eval: both variants on the same (old) variables, so the forwards must agree
+    # eval: both variants on the same (old) variables, so the forwards must agree; "new" with
+    # the kernels precomputed once (what a predictor does), "old" rebuilding them every call
+    from ssconv_jax.nn.conv import precompute_kernels
+
     v = {"params": states["old"].params, "batch_stats": states["old"].batch_stats}
+    t0 = time.perf_counter()
+    ev_vars = {"old": v, "new": jax.block_until_ready(
+        precompute_kernels(net, v, *eval_inputs, train=False))}
+    res["precompute_kernels_s"] = time.perf_counter() - t0
+    with variants["new"]():
+        jax.block_until_ready(evals["new"](ev_vars["new"], *eval_inputs))  # compiles
     outs = {}
-    for _ in range(R):
-        for name in variants:
+    for r in range(R):
+        for name in (list(variants) if r % 2 == 0 else list(variants)[::-1]):
             t0 = time.perf_counter()
-            outs[name] = jax.block_until_ready(evals[name](v, *eval_inputs))
+            outs[name] = jax.block_until_ready(evals[name](ev_vars[name], *eval_inputs))
             times[name]["eval_s"].append(time.perf_counter() - t0)
     diffs["train_metrics_max_abs"] = metric_diff
     diffs["train_loss_max_rel"] = loss_rel

@@ -20,11 +20,16 @@ under ``jax.profiler``, each executed XLA op's self time (nested ops subtracted)
 its HLO metadata to forward / backward (``transpose(...)`` in the op name), the network part
 (backbone, encoder rest = voxelise + Tensor-to-Point, steering, heads, loss + optimiser) and the
 op's kind (conv, kernel, rulebook, norm, gate, dropout, pool, other); also the host time of
-building the next batch. ``--skip-parts`` / ``--skip-wholes`` leave out the other sections.
+building the next batch. ``--trace-eval`` does the same for the compiled eval forward
+(inference: ``train=False``, ``--n-iter`` steering passes, default the config's), once with the
+kernels rebuilt from the basis at every call and once with them precomputed
+(``nn.precompute_kernels``), median forward times of both measured interleaved, poses compared.
+``--skip-parts`` / ``--skip-wholes`` leave out the other sections.
 
     python3 benchmarks/pipeline_profile.py            # CPU preset, ~5 min
     python3 benchmarks/pipeline_profile.py --full     # GPU preset
     python3 benchmarks/pipeline_profile.py --trace --skip-parts --data DEMO_DATA  # the step only
+    python3 benchmarks/pipeline_profile.py --trace-eval --skip-parts --skip-wholes  # inference only
 
 Writes ``benchmarks/results/pipeline_profile{,_full}.json`` and ``.png``.
 """
@@ -73,6 +78,10 @@ def main() -> None:
     ap.add_argument("--data", default=None, help="a BOP dataset root (default: plain12_table.py's)")
     ap.add_argument("--trace", action="store_true", help="break the training step down (jax.profiler)")
     ap.add_argument("--trace-steps", type=int, default=4)
+    ap.add_argument("--trace-eval", action="store_true",
+                    help="break the eval forward (inference) down (jax.profiler)")
+    ap.add_argument("--n-iter", type=int, default=None,
+                    help="steering passes of the traced eval forward (default: the config's)")
     ap.add_argument("--skip-parts", action="store_true", help="skip the separately jitted components")
     ap.add_argument("--skip-wholes", action="store_true", help="skip the whole forward / step timings")
     ap.add_argument("--tag", default="")
@@ -133,6 +142,15 @@ def main() -> None:
     if args.trace:
         res["trace"] = trace_step(preset, cfg, samples, batch_size, args.trace_steps)
         log(trace_table(res["trace"]))
+    if args.trace_eval:
+        res["trace_eval"] = trace_eval(net, variables, inputs, args.n_iter, args.trace_steps,
+                                       args.repeats)
+        for name, tr in res["trace_eval"]["variants"].items():
+            log(f"eval forward, kernels {name}:\n" + trace_table(tr, "eval forward"))
+        log(f"eval forward median {1000 * res['trace_eval']['rebuilt_median_s']:.1f} ms (kernels "
+            f"rebuilt) vs {1000 * res['trace_eval']['precomputed_median_s']:.1f} ms (precomputed), "
+            f"max |dR| {res['trace_eval']['max_abs_dR']:.2g}, max |dt| "
+            f"{res['trace_eval']['max_abs_dt_m']:.2g} m")
     res["machine"]["loadavg_end"] = list(os.getloadavg())
     total = sum(p["median_s"] for p in parts.values())
     res["sum_of_parts_s"] = total
@@ -292,9 +310,6 @@ def _category(op_name: str) -> tuple[str, str, str]:
 
 def trace_step(preset, cfg, samples, batch_size: int, steps: int) -> dict:
     """Where a compiled ``Trainer.step`` of the demo's task spends its time (see the docstring)."""
-    import re
-    import tempfile
-
     from ssconv_jax.models.instance import InstancePoseNet
     from ssconv_jax.pipelines.instance_task import InstanceBatches, instance_task
     from ssconv_jax.training.loop import Trainer
@@ -308,13 +323,8 @@ def trace_step(preset, cfg, samples, batch_size: int, steps: int) -> dict:
     trainer = Trainer(task, dataclasses.replace(preset.train, batch_size=batch_size, out_dir=None,
                                                 progress=False))
     state = trainer.init_state(batches(0))
-    hlo = trainer._step.lower(replicate(state, trainer.mesh),
-                              shard_batch(batches(0), trainer.mesh)).compile().as_text()
-    names = {}
-    for line in hlo.splitlines():
-        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
-        if m:
-            names[m.group(1)] = m.group(2)
+    names = _op_names(trainer._step.lower(replicate(state, trainer.mesh),
+                                          shard_batch(batches(0), trainer.mesh)).compile().as_text())
     host, step_s = [], []
     for s in range(2):  # warm-up (compiles)
         state, m = trainer.step(state, batches(s))
@@ -327,11 +337,42 @@ def trace_step(preset, cfg, samples, batch_size: int, steps: int) -> dict:
         state, m = trainer.step(state, batch)
         jax.block_until_ready(m["loss"])
         step_s.append(time.perf_counter() - t0)
+    state_box = [state]
+
+    def one_step(s):
+        state_box[0], m = trainer.step(state_box[0], batches(s))
+        jax.block_until_ready(m["loss"])
+
+    cats = _traced_op_seconds(one_step, range(2 + steps, 2 + 2 * steps), names)
+    return {"steps": steps, "step_median_s": float(np.median(step_s)),
+            "host_batch_median_s": float(np.median(host)),
+            "op_seconds_per_step": cats,
+            "note": "op seconds are summed over XLA's threads (can exceed the step's wall time)"}
+
+
+def _op_names(hlo_text: str) -> dict:
+    """HLO instruction name -> its metadata op_name (the jax name stack), of compiled HLO text."""
+    import re
+
+    names = {}
+    for line in hlo_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]*)\"", line)
+        if m:
+            names[m.group(1)] = m.group(2)
+    return names
+
+
+def _traced_op_seconds(run_once, calls, names: dict) -> dict:
+    """Seconds per call of each (direction | part | kind) category: ``run_once(i)`` for every i
+    of ``calls`` under ``jax.profiler``, the executed ops' self times attributed by ``names``
+    (:func:`_op_names` of the compiled computation), sorted by time."""
+    import tempfile
+
+    calls = list(calls)
     with tempfile.TemporaryDirectory() as d:
         jax.profiler.start_trace(d)
-        for s in range(2 + steps, 2 + 2 * steps):
-            state, m = trainer.step(state, batches(s))
-            jax.block_until_ready(m["loss"])
+        for i in calls:
+            run_once(i)
         jax.profiler.stop_trace()
         selfs = _self_times(d)
     cats: dict = {}
@@ -342,18 +383,50 @@ def trace_step(preset, cfg, samples, batch_size: int, steps: int) -> dict:
             key = "executor overhead"
         else:
             key = "unattributed ops"
-        cats[key] = cats.get(key, 0.0) + ns / 1e9 / steps
-    return {"steps": steps, "step_median_s": float(np.median(step_s)),
-            "host_batch_median_s": float(np.median(host)),
-            "op_seconds_per_step": dict(sorted(cats.items(), key=lambda kv: -kv[1])),
-            "note": "op seconds are summed over XLA's threads (can exceed the step's wall time)"}
+        cats[key] = cats.get(key, 0.0) + ns / 1e9 / len(calls)
+    return dict(sorted(cats.items(), key=lambda kv: -kv[1]))
 
 
-def trace_table(tr: dict) -> str:
+def trace_eval(net, variables, inputs, n_iter, steps: int, repeats: int) -> dict:
+    """Where the compiled eval forward (inference, ``n_iter`` steering passes) spends its time,
+    with the SSConv kernels rebuilt from the basis at every call ("rebuilt", what a plain
+    ``net.apply`` does) and precomputed once (``nn.precompute_kernels``); both forwards timed
+    interleaved (``repeats`` each, median) and their poses compared."""
+    from ssconv_jax.nn.conv import precompute_kernels
+
+    kw = dict(train=False, n_iter=n_iter)
+    fwd = jax.jit(lambda v, *a: net.apply(v, *a, **kw))
+    t0 = time.perf_counter()
+    pre = jax.block_until_ready(precompute_kernels(net, variables, *inputs, **kw))
+    precompute_s = time.perf_counter() - t0
+    out, res = {}, {"n_iter": n_iter, "steps": steps, "precompute_s": precompute_s, "variants": {}}
+    times = {"rebuilt": [], "precomputed": []}
+    for name, v in (("rebuilt", variables), ("precomputed", pre)):
+        names = _op_names(fwd.lower(v, *inputs).compile().as_text())
+        out[name] = jax.block_until_ready(fwd(v, *inputs))  # compiles
+        cats = _traced_op_seconds(lambda _, v=v: jax.block_until_ready(fwd(v, *inputs)),
+                                  range(steps), names)
+        res["variants"][name] = {"op_seconds_per_step": cats}
+    for r in range(repeats):
+        order = [("rebuilt", variables), ("precomputed", pre)]
+        for name, v in (order if r % 2 == 0 else order[::-1]):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fwd(v, *inputs))
+            times[name].append(time.perf_counter() - t0)
+    for name in times:
+        res["variants"][name]["step_median_s"] = float(np.median(times[name]))
+        res[f"{name}_median_s"] = float(np.median(times[name]))
+    res["max_abs_dR"] = float(jnp.max(jnp.abs(out["rebuilt"]["R"] - out["precomputed"]["R"])))
+    res["max_abs_dt_m"] = float(jnp.max(jnp.abs(out["rebuilt"]["t"] - out["precomputed"]["t"])))
+    return res
+
+
+def trace_table(tr: dict, what: str = "train step") -> str:
     total = sum(tr["op_seconds_per_step"].values())
-    lines = [f"train step {1000 * tr['step_median_s']:.1f} ms (median), host batch "
-             f"{1000 * tr['host_batch_median_s']:.1f} ms; op time summed over threads "
-             f"{1000 * total:.1f} ms/step", "", "| direction / part / kind | ms per step | share |",
+    host = (f", host batch {1000 * tr['host_batch_median_s']:.1f} ms"
+            if "host_batch_median_s" in tr else "")
+    lines = [f"{what} {1000 * tr['step_median_s']:.1f} ms (median){host}; op time summed over "
+             f"threads {1000 * total:.1f} ms/call", "", "| direction / part / kind | ms per call | share |",
              "|---|---|---|"]
     for k, v in tr["op_seconds_per_step"].items():
         if v >= 0.002 * total:

@@ -9,6 +9,7 @@ t -> Q t), q and the steered features are unchanged, so whatever follows is inva
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from typing import Sequence
@@ -23,16 +24,66 @@ from ssconv_jax.core.point_voxel import INTERPOLATIONS, voxelize
 from ssconv_jax.core.rotations import rotate_features
 from ssconv_jax.nn.block import SSConvBlock
 
-__all__ = ["FeatureSteering", "steer", "steering_of"]
+__all__ = ["STEER_ROTATIONS", "FeatureSteering", "steer", "steer_rotation", "steering_of"]
+
+#: How :func:`steer` applies D(R)^T to the features: "fma" skips the 0e blocks (D_0 = 1) and
+#: writes each output component of an l-block as 2l + 1 multiply-adds of per-sample scalars,
+#: which XLA fuses into one pass over the block; "einsum" is ``rotate_features`` (a batched
+#: matmul with a 2l + 1 contraction). On XLA:CPU (the demo's four levels, batch 16, 256
+#: points) "fma" is ~1.8x faster forward (5-12 ms against 9-20 ms) but its gradient ~2x slower
+#: (the backward of the unrolled sums), so "auto" (default) takes "fma" for an eval-mode
+#: forward (``train=False``) and "einsum" where gradients are taken. Same result to float
+#: rounding (another summation order).
+STEER_ROTATIONS = ("auto", "fma", "einsum")
+_ROTATION = ["auto"]
 
 
-def steer(points, features, irreps, R, t):
+@contextlib.contextmanager
+def steer_rotation(kind: str):
+    """Within the block, :func:`steer` rotates features with ``kind`` (:data:`STEER_ROTATIONS`;
+    "einsum" everywhere is the previous implementation, kept for A/B measurements); read when a
+    function is traced (a compiled function keeps the one it was traced with)."""
+    if kind not in STEER_ROTATIONS:
+        raise ValueError(f"kind: unknown {kind!r}; choose one of {STEER_ROTATIONS}")
+    _ROTATION.append(kind)
+    try:
+        yield
+    finally:
+        _ROTATION.pop()
+
+
+def _unrotate_fma(features, irreps, R):
+    """D(R)^T f for features (B, N, C) of type ``irreps``, R (B, 3, 3): per l-block
+    (B, N, mul, d), out[..., i] = sum_j f[..., j] D[b, j, i] as d fused multiply-adds."""
+    cache, pieces, start = {}, [], 0
+    for mul, ir in irreps:
+        block = features[..., start: start + mul * ir.dim]
+        start += mul * ir.dim
+        if ir.l == 0 or mul == 0:  # D_0(R) = 1 for a rotation (det 1): the block is unchanged
+            pieces.append(block)
+            continue
+        if ir not in cache:
+            cache[ir] = jax.vmap(ir.D_from_matrix)(R).astype(features.dtype)[:, None, None]
+        D = cache[ir]  # (B, 1, 1, d, d)
+        x = block.reshape(block.shape[:-1] + (mul, ir.dim))
+        cols = [sum(x[..., j] * D[..., j, i] for j in range(ir.dim)) for i in range(ir.dim)]
+        pieces.append(jnp.stack(cols, -1).reshape(block.shape))
+    return jnp.concatenate(pieces, axis=-1) if pieces else features
+
+
+def steer(points, features, irreps, R, t, train: bool = True):
     """Steer one batch: points (B, N, 3) -> R^T (p - t); features (B, N, C) -> D(R)^T f.
 
-    R (B, 3, 3), t (B, 3). Row-vector form: f' = f D(R), q = (p - t) R.
+    R (B, 3, 3) rotations, t (B, 3). Row-vector form: f' = f D(R), q = (p - t) R. The
+    features' rotation is the one of :func:`steer_rotation`; with "auto" (default) ``train``
+    says whether gradients will be taken ("einsum") or not ("fma", the faster forward).
     """
     q = jnp.einsum("bni,bij->bnj", points - t[:, None, :], R)
-    return q, rotate_features(features, as_irreps(irreps), R[:, None], inverse=True)
+    irreps = as_irreps(irreps)
+    kind = _ROTATION[-1]
+    if kind == "fma" or (kind == "auto" and not train):
+        return q, _unrotate_fma(features, irreps, R)
+    return q, rotate_features(features, irreps, R[:, None], inverse=True)
 
 
 class FeatureSteering(nn.Module):
@@ -74,14 +125,16 @@ class FeatureSteering(nn.Module):
         q, in_grid = None, valid
         for k, irreps in enumerate(self.level_irreps):
             irreps = as_irreps(irreps)
-            q, f = steer(points, features[k], irreps, R, t)
+            with jax.named_scope(f"level{k}_steer"):
+                q, f = steer(points, features[k], irreps, R, t, train)
             if self.refine is not None and not self.refine[k]:
                 outs.append(jnp.where(valid[..., None], f, 0))
                 continue
             vox = functools.partial(voxelize, voxel_size=self.voxel_sizes[k],
                                     spatial_shape=self.grid_shapes[k],
                                     capacity=self.capacities[k], irreps=irreps)
-            vg = jax.vmap(vox)(q, f, valid)
+            with jax.named_scope(f"level{k}_voxelize"):  # named for the profiles
+                vg = jax.vmap(vox)(q, f, valid)
             x = SSConvBlock(irreps, mode="dilating", out_capacity=self.dilate_capacities[k],
                             dropout=self.dropout,
                             dropout_per=self.dropout_per, dataflow=self.dataflow, momentum=self.momentum,
@@ -90,7 +143,8 @@ class FeatureSteering(nn.Module):
                             dropout_per=self.dropout_per, dataflow=self.dataflow,
                             momentum=self.momentum, name=f"level{k}_subm")(x, train=train)
             g = (q - vg.origin[:, None, :]) / self.voxel_sizes[k]
-            fk, _ = jax.vmap(INTERPOLATIONS[self.interpolation])(x, g, valid)
+            with jax.named_scope(f"level{k}_to_points"):
+                fk, _ = jax.vmap(INTERPOLATIONS[self.interpolation])(x, g, valid)
             outs.append(fk)
             overflow = overflow | x.overflow | vg.st.overflow
             dropped = dropped + vg.n_dropped

@@ -50,6 +50,7 @@ def test_basis_equivariant_continuous_rotations_float32():
     assert err <= 1e-5
 
 
+@pytest.mark.slow  # ~9 s (x64 compiles anew); the float32 twin above is in the default run
 def test_basis_equivariant_continuous_rotations_float64():
     with jax.enable_x64(True):
         key = jax.random.PRNGKey(4)

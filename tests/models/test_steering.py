@@ -78,3 +78,36 @@ def test_steering_a_posed_input_gives_the_features_of_the_input():
     assert np.mean(errs) < 1.0  # same order as the features, not garbage
     # and the check is sensitive: steering with the wrong pose breaks the equality
     assert np.abs(out[-1] - base).max() > 1e-2
+
+
+def test_steer_rotations_agree_and_the_switch_is_checked():
+    import pytest
+
+    from ssconv_jax.models.steering import steer_rotation
+
+    irreps = "1x0e+2x1o+1x3o+1x0o"  # l = 3 (the largest), a mul > 1, a pseudoscalar
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3, 3)))[0]
+    R = jnp.asarray(R * np.linalg.det(R)[:, None, None], jnp.float32)  # proper rotations
+    t = jnp.asarray(rng.normal(size=(3, 3)), jnp.float32)
+    p = jnp.asarray(rng.normal(size=(3, 5, 3)), jnp.float32)
+    f = jnp.asarray(rng.normal(size=(3, 5, e3nn.Irreps(irreps).dim)), jnp.float32)
+
+    def both(p, f, R, t):  # one compile: "auto" in eval mode ("fma") and "einsum"
+        q, fast = steer(p, f, irreps, R, t, train=False)
+        with steer_rotation("einsum"):
+            q2, ref = steer(p, f, irreps, R, t, train=False)
+        with steer_rotation("fma"):
+            forced = steer(p, f, irreps, R, t)[1]
+        back = jnp.einsum("bij,bnj->bni", jax.vmap(e3nn.Irreps(irreps).D_from_matrix)(R), fast)
+        return q, q2, fast, ref, forced, back
+
+    q, q2, fast, ref, forced, back = jax.jit(both)(p, f, R, t)
+    np.testing.assert_array_equal(np.asarray(q), np.asarray(q2))
+    np.testing.assert_array_equal(np.asarray(fast), np.asarray(forced))
+    np.testing.assert_allclose(np.asarray(fast), np.asarray(ref), rtol=1e-5, atol=1e-6)
+    # and both are D(R)^T f: rotating back with D(R) gives f
+    np.testing.assert_allclose(np.asarray(back), np.asarray(f), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="kind"):
+        with steer_rotation("loop"):
+            pass

@@ -190,3 +190,32 @@ def test_pooling_odd_grid_drops_no_site():
     y = sj.avg_pool(st)
     assert y.spatial_shape == (3, 3, 3)  # ceil mode where the floor size would drop row 4
     np.testing.assert_allclose(float(jnp.sum(y.features)) * 8, 3.0, rtol=1e-6)
+
+
+@pytest.mark.slow  # ~5 s; an opt-in inference path (precompute_kernels), not the default
+def test_precomputed_kernels_give_the_same_outputs_and_are_checked():
+    from ssconv_jax.nn.conv import KERNELS, SSConv, kernel_of, precompute_kernels
+
+    layer = SSConv(L3)
+    st = _cloud(seed=2)
+    variables = jax.jit(layer.init)(jax.random.PRNGKey(3), st)
+    assert KERNELS not in variables  # init records nothing: training never sees a stale kernel
+    pre = precompute_kernels(layer, variables, st)
+    stored = pre[KERNELS]["kernel"]
+    zeroed = {**pre, KERNELS: {"kernel": jnp.zeros_like(stored)}}
+
+    @jax.jit
+    def run(v, pre, zeroed, st):  # one compile for the three applies
+        return (layer.apply(v, st).features, layer.apply(pre, st).features,
+                layer.apply(zeroed, st).features, kernel_of(v["params"], layer, st.irreps))
+
+    want, got, zero, kernel = run(variables, pre, zeroed, st)
+    np.testing.assert_allclose(np.asarray(stored), np.asarray(kernel), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(want))) > 1e-3
+    # the stored kernel is what runs (not rebuilt from the weights) ...
+    assert float(jnp.max(jnp.abs(zero))) == 0.0
+    # ... and one of the wrong shape is refused, naming the collection (at trace time)
+    bad = {**pre, KERNELS: {"kernel": stored[..., :-1]}}
+    with pytest.raises(ValueError, match="kernels"):
+        jax.eval_shape(layer.apply, bad, st)

@@ -88,7 +88,9 @@ def test_masked_dense_network_equals_sparse_network_at_active_sites(dense, spars
     assert max(float(np.abs(x - y).max()) for x, y in zip(a, c, strict=True)) > 1e-2
 
 
-@pytest.mark.parametrize("variant, equivariant", [("ss", True), ("st", True), ("sp", False)])
+@pytest.mark.parametrize("variant, equivariant", [
+    ("ss", True), ("st", True),
+    pytest.param("sp", False, marks=pytest.mark.slow)])  # the control (~9 s): the check can fail
 def test_grid_rotation_equivariance(variant, equivariant):
     v, apply = _net(variant)
     err = equivariance_error(lambda x: tuple(apply(v, x)), _batch(), ROTS)

@@ -136,10 +136,10 @@ def test_bad_arguments():
     pytest.param(tuple(d for d in sj.DATAFLOWS if d != DEFAULT_DATAFLOW), marks=pytest.mark.slow)])
 def test_folded_stacked_batch_equals_each_sample_and_dense(monkeypatch, dataflows):
     """A stacked batch through its folded rulebook (the default build): each sample equals its
-    own convolution and the dense lax conv (the default dataflow in the default run, the others
-    with --runslow); with the default dataflow also: the gradients equal the vmapped build's,
-    two batch axes fold too, and slicing the folded lists per sample (a vmap over the rulebook)
-    is refused with a clear error."""
+    own convolution and the dense lax conv, and slicing the folded lists per sample (a vmap over
+    the rulebook) is refused with a clear error (the default dataflow in the default run); with
+    --runslow also the other dataflows, the gradients (equal to the vmapped build's) and two
+    batch axes."""
     from ssconv_jax.core import rulebook as R
     from ssconv_jax.core.rulebook import build_policy
 
@@ -157,7 +157,9 @@ def test_folded_stacked_batch_equals_each_sample_and_dense(monkeypatch, dataflow
             np.testing.assert_allclose(y.to_dense()[i], ref, atol=2e-5)
             np.testing.assert_allclose(y.features[i], sj.sparse_conv(s, K, dataflow=df).features,
                                        atol=2e-6)
-    if DEFAULT_DATAFLOW not in dataflows:
+    with pytest.raises(ValueError, match="fold a batch of 2"):
+        jax.vmap(lambda f, r: sj.apply_rulebook(f, r, K))(batch.features, rb)
+    if DEFAULT_DATAFLOW in dataflows:  # gradients and two batch axes: in the --runslow case
         return
     with build_policy("vmapped"):
         old = sj.conv_rulebook(batch)
@@ -174,5 +176,3 @@ def test_folded_stacked_batch_equals_each_sample_and_dense(monkeypatch, dataflow
     one = sj.sparse_conv(batch, K).features
     np.testing.assert_allclose(y2[0], one, atol=2e-6)
     np.testing.assert_allclose(y2[1], one[::-1], atol=2e-6)
-    with pytest.raises(ValueError, match="fold a batch of 2"):
-        jax.vmap(lambda f, r: sj.apply_rulebook(f, r, K))(batch.features, rb)

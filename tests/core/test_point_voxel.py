@@ -127,8 +127,8 @@ def test_nearest3_matches_brute_force_knn_and_commutes_with_grid_rotations():
         np.testing.assert_allclose(np.asarray(fr), np.asarray(ours) @ D.T, atol=1e-5)
 
 
-@pytest.mark.parametrize("method", ["trilinear", "nearest3"])
-def test_interpolation_combines_and_lookups_agree(method):
+@pytest.mark.parametrize("method", ["trilinear", pytest.param("nearest3", marks=pytest.mark.slow)])
+def test_interpolation_combines_and_lookups_agree(method):  # nearest3 (not the default): --runslow
     from ssconv_jax.core import point_voxel as pv
 
     rng = np.random.default_rng(7)

@@ -71,7 +71,8 @@ def test_single_layer_dense_conv_masked_to_active_sites_equals_sparse_conv():
     np.testing.assert_allclose(avg_pool(st).to_dense(), dense_avg_pool(st.to_dense()[None])[0], atol=1e-6)
 
 
-@pytest.mark.parametrize("dense, sparse", [("st", "ss"),
+# ~15 s each (two networks compile); the single-layer twin above is in the default run
+@pytest.mark.parametrize("dense, sparse", [pytest.param("st", "ss", marks=pytest.mark.slow),
                                            pytest.param("dense", "sp", marks=pytest.mark.slow)])
 def test_masked_dense_network_equals_sparse_network_at_active_sites(dense, sparse):
     vs, apply_s = _net(sparse)

@@ -75,6 +75,7 @@ def test_equivariance_check_detects_a_broken_layer(apply_fns):
         sj.assert_equivariant(broken, st, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow  # ~15 s; core/test_conv.py::test_padding_is_inert is the default run's twin
 def test_padding_rows_do_not_change_outputs_or_stats(net_and_vars):
     net, variables = net_and_vars
     x = random_dense((G, G, G), 4, 0.1, 3)

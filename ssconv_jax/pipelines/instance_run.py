@@ -278,9 +278,11 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
         names = layout_object_names(dataset, found) if dataset is not None else {}
     icp = run_refinement(config, refine)
     pred = make_predictor(net, variables, n_iter=n_iter, refine=icp)
+    # ICP matches against the batch's model points; otherwise evaluate_predictor's default
+    dense = {"n_model_points": icp.model_points} if icp else {}
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
-                             n_model_points=icp.model_points if icp else 500, progress=progress,
-                             names={int(o): names.get(int(o), str(o)) for o in known}, on_empty=lost)
+                             progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
+                             on_empty=lost, **dense)
     res.config.update(refine=icp.to_dict() if icp else None, bop_csv=str(out_dir / csv_name),
                       dataset_counts=counts, layout=found,
                       masks=mask_source if found == "densefusion" else None)

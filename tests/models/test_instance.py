@@ -76,8 +76,11 @@ def test_a_nan_point_is_dropped_and_counted():
     without = valid.copy()
     without[0, 5] = False
     ref = apply(variables, pts, rgb, without, oi)
-    pts[0, 5] = np.nan
-    out = apply(variables, pts, rgb, valid, oi)
+    # a copy: on CPU jax may alias a numpy input (jax-ml/jax#37830) and runs asynchronously,
+    # so writing NaN into ``pts`` could reach the ``ref`` call still in flight (CI saw it)
+    bad = pts.copy()
+    bad[0, 5] = np.nan
+    out = apply(variables, bad, rgb, valid, oi)
     assert np.asarray(out["n_dropped"]).tolist() == [1, 0]
     for k in ("R", "t"):
         np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), atol=2e-5, err_msg=k)

@@ -20,7 +20,7 @@ __all__ = ["add_predict_parser", "run_predict_cmd"]
 _ONE = ("cloud", "depth", "mask", "rgb", "camera", "obj_id", "mask_value")
 _MANY = ("dataset", "split", "frames", "viz", "models", "objects", "batch_size", "init", "refine")
 #: the many-objects flags a tracked sequence does not take
-_NOT_TRACKING = ("dataset", "split", "models", "objects", "batch_size", "n_iter", "refine")
+_NOT_TRACKING = ("dataset", "split", "models", "objects", "batch_size", "n_iter", "refine", "views")
 
 
 #: ``--checkpoint demo``: the weights of ``ssconv-jax demo`` (instance, preset cpu) that ship
@@ -56,6 +56,17 @@ def run_predict_cmd(args: argparse.Namespace) -> int:
     return _predict_one(spec, args)
 
 
+def _views_option(fn, spec, args) -> dict:
+    """``--views`` as the keyword of ``fn`` (refused where the task has no view consensus)."""
+    from ssconv_jax.cli.tasks import accepts
+
+    if args.views is None:
+        return {}
+    if not accepts(fn, "views"):
+        raise UsageError(f"--views does not apply to {spec.name} runs ({args.checkpoint})")
+    return {"views": args.views == "consensus"}
+
+
 def _predict_many(spec, args) -> int:
     if spec.predict_many is None:
         raise UsageError(f"--checkpoint {args.checkpoint}: a {spec.name!r} run has no predict over "
@@ -64,7 +75,7 @@ def _predict_many(spec, args) -> int:
         raise UsageError("--out: give the folder for the BOP CSV and poses.json")
     from ssconv_jax.cli.tasks import accepts
 
-    extra = {}
+    extra = _views_option(spec.predict_many, spec, args)
     if args.refine is not None:
         if not accepts(spec.predict_many, "refine"):
             raise UsageError(f"--refine does not apply to {spec.name} runs ({args.checkpoint})")
@@ -112,7 +123,8 @@ def _predict_one(spec, args) -> int:
     else:
         points, rgb = cloud_from_rgbd(args.rgb, args.depth, args.mask, args.camera,
                                       mask_value=args.mask_value)
-    out = spec.predict(args.checkpoint, points, rgb, args.obj_id, args.n_iter, args.which or "best")
+    out = spec.predict(args.checkpoint, points, rgb, args.obj_id, args.n_iter, args.which or "best",
+                       **_views_option(spec.predict, spec, args))
     extra = {"obj_id": out["obj_id"], "n_points_in": out["n_points_in"], "time_s": out["time_s"],
              "stage1": {"R": out["R1"].tolist(), "t_m": out["t1"].tolist()},
              "checkpoint": str(args.checkpoint)}
@@ -200,6 +212,9 @@ def add_predict_parser(sub) -> argparse.ArgumentParser:
     add_quiet(many)
     p.add_argument("--n-iter", type=int, default=None,
                    help="refinement passes (default: the run's config)")
+    p.add_argument("--views", choices=("consensus", "none"), default=None,
+                   help="instance: the consensus of the network on turned copies of each cloud, "
+                        "or one pass (default: the run's config, consensus in the cpu demo preset)")
     p.add_argument("--which", choices=("best", "latest"), default=None,
                    help="checkpoint of a run folder to use (default best; tracking: latest)")
     p.add_argument("--out", help="one object: pose JSON to write (default: print); many: the "

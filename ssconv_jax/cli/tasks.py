@@ -24,7 +24,7 @@ __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_pre
 EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which",
                     "--lost": "lost", "--protocol": "protocol", "--layout": "layout",
                     "--mask": "test_mask", "--detections": "detections",
-                    "--allow-pickle": "allow_pickle", "--refine": "refine"}
+                    "--allow-pickle": "allow_pickle", "--refine": "refine", "--views": "views"}
 #: train flags of the instance task's dataset: flag -> run-config field
 TRAIN_DATASET_OPTIONS = {"--layout": "layout", "--mask": "test_mask"}
 
@@ -134,6 +134,8 @@ def run_evaluate_cmd(args: argparse.Namespace) -> int:
             value = names_table(value)
         elif key == "refine":
             value = value == "icp"
+        elif key == "views":
+            value = value == "consensus"
         options[key] = value
     if args.overwrite:
         if not accepts(spec.evaluate, "overwrite"):
@@ -210,7 +212,7 @@ def add_task_parsers(sub) -> None:
         examples="  ssconv-jax evaluate --checkpoint runs/lm --dataset path/to/lm --split test\n"
                  "  ssconv-jax evaluate --checkpoint runs/df --mask segnet   # DenseFusion LineMOD\n"
                  "  ssconv-jax evaluate --checkpoint runs/lm --lost fail   # BOP: lost = wrong\n"
-                 "  ssconv-jax evaluate --checkpoint runs/lm --refine none   # the network alone\n"
+                 "  ssconv-jax evaluate --checkpoint runs/lm --refine none --views none   # one pass\n"
                  "  ssconv-jax evaluate --checkpoint runs/cat --split real/test --iou legacy\n")
     p.add_argument("--checkpoint", required=True, help="run folder of `ssconv-jax train`")
     p.add_argument("--dataset", help="BOP / NOCS root or DenseFusion's Linemod_preprocessed "
@@ -231,6 +233,10 @@ def add_task_parsers(sub) -> None:
                    help="instance: refine the network's poses by ICP against the object model "
                         "(icp) or score them as they are (none, the paper's protocol; default: "
                         "the run's config, icp in the cpu demo preset)")
+    p.add_argument("--views", choices=("consensus", "none"), default=None,
+                   help="instance: the pose is the consensus of the network on turned copies of "
+                        "each cloud (pipelines.pose_views), or one pass (none, the paper's "
+                        "protocol; default: the run's config, consensus in the cpu demo preset)")
     p.add_argument("--iou", choices=("exact", "aabb", "legacy"), default=None,
                    help="category: 3D IoU of the main table (default exact; the legacy value is "
                         "always printed too)")

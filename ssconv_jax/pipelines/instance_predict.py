@@ -39,9 +39,15 @@ from ssconv_jax.metrics.instance_eval import bop_csv_name
 from ssconv_jax.metrics.pose import write_bop_csv
 from ssconv_jax.pipelines.batch_predict import detection_batch, predict_in_batches
 from ssconv_jax.pipelines.driver import Report
-from ssconv_jax.pipelines.instance_run import BOP_METHOD, load_instance_model, run_refinement
-from ssconv_jax.pipelines.instance_task import MODEL_KEYS, eval_apply
+from ssconv_jax.pipelines.instance_run import (
+    BOP_METHOD,
+    load_instance_model,
+    run_refinement,
+    run_views,
+)
+from ssconv_jax.pipelines.instance_task import MODEL_KEYS, instance_apply
 from ssconv_jax.pipelines.pose_refine import IcpRefine, refiner
+from ssconv_jax.pipelines.pose_views import ViewConsensus
 from ssconv_jax.pipelines.scaffold import trained_objects
 
 __all__ = ["POSES_FILE", "bop_detections", "predict_detections", "predict_many_instance",
@@ -76,9 +82,11 @@ def bop_detections(root, split: str, objects=None, mask: str = "visib",
 
 
 def predict_detections(config, variables, detections, *, batch_size: int = 16,
-                       n_iter: int | None = None, seed: int = 0, progress: bool = True) -> dict:
+                       n_iter: int | None = None, seed: int = 0, progress: bool = True,
+                       views: ViewConsensus | None = None) -> dict:
     """Poses of ``detections`` by the network of ``config`` (an InstanceRunConfig) with
-    ``variables``, ``batch_size`` at a time in one fixed shape. Returns {"rows": one dict per
+    ``variables``, ``batch_size`` at a time in one fixed shape (with ``views``: the view
+    consensus of :mod:`ssconv_jax.pipelines.pose_views`). Returns {"rows": one dict per
     detection (module docstring; a lost one has ``predicted`` False and no pose), "compilations":
     how many times the network's apply compiled during the call, "first_batch_s",
     "predict_s"}."""
@@ -87,7 +95,8 @@ def predict_detections(config, variables, detections, *, batch_size: int = 16,
     def fill(out, j):
         return {"R": out["R"][j], "t_m": out["t"][j], "R1": out["R1"][j], "t1_m": out["t1"][j]}
 
-    return predict_in_batches(detections, [_row(d) for d in detections], eval_apply(model, n_iter),
+    return predict_in_batches(detections, [_row(d) for d in detections],
+                              instance_apply(model, n_iter, views),
                               variables, MODEL_KEYS, ("R", "t", "R1", "t1"), model.object_ids,
                               model.encoder.n_points, fill, batch_size=batch_size, seed=seed,
                               progress=progress, units_hint="clouds in millimetres? depth_scale?")
@@ -174,7 +183,7 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
                           out_dir, objects=None, batch_size: int = 16, n_iter: int | None = None,
                           which: str = "best", viz_dir=None, models=None, progress: bool = True,
                           overwrite: bool = False, method: str = BOP_METHOD,
-                          refine: bool | None = None) -> Report:
+                          refine: bool | None = None, views: bool | None = None) -> Report:
     """Poses of every object of a BOP split (``dataset`` root + ``split``, default the run's
     test split) or of a frames folder (``frames``), written into ``out_dir`` (module docstring);
     ``run_dir`` is a run folder or its exported file. Files already there are replaced only with
@@ -182,7 +191,8 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
     with the meshes of ``models`` (a BOP ``models/`` folder; default: the dataset's, else the
     run's dataset's). ``refine``: ICP of the network's poses against those meshes (None: as the
     run's config says; True / False: on / off; see
-    :func:`~ssconv_jax.pipelines.instance_run.run_refinement`). Returns a Report (text: counts,
+    :func:`~ssconv_jax.pipelines.instance_run.run_refinement`); ``views`` likewise for the view
+    consensus (:func:`~ssconv_jax.pipelines.instance_run.run_views`). Returns a Report (text: counts,
     files, timing; summary; result: rows)."""
     if (dataset is None) == (frames is None):
         raise ValueError("give dataset (a BOP root, with split) or frames (a folder), not both")
@@ -199,7 +209,7 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
     if existing and not overwrite:
         raise FileExistsError(f"{existing[0]} exists; pass overwrite=True (--overwrite) or another "
                               "out_dir (--out)")
-    icp = run_refinement(config, refine)
+    icp, consensus = run_refinement(config, refine), run_views(config, views)
     models_dir = _models_dir(models, dataset, config) if viz_dir is not None or icp else None
     t0 = time.perf_counter()
     dets = (frame_detections(frames, want) if frames is not None
@@ -208,7 +218,7 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
         raise ValueError(f"{'frames' if frames is not None else 'dataset'}: no object of "
                          f"{list(want)} to pose in {frames or dataset}")
     res = predict_detections(config, variables, dets, batch_size=batch_size, n_iter=n_iter,
-                             progress=progress)
+                             progress=progress, views=consensus)
     rows = res["rows"]
     kept = (refine_rows(icp, dets, rows, models_dir, config.model.encoder.n_points,
                         batch_size=batch_size) if icp else None)
@@ -229,7 +239,8 @@ def predict_many_instance(run_dir, *, dataset=None, split: str | None = None, fr
                "batch_size": int(batch_size), "compilations": res["compilations"],
                "first_batch_s": res["first_batch_s"], "predict_s": res["predict_s"],
                "bop_csv": os.fspath(out_dir / csv_name), "checkpoint": os.fspath(run_dir),
-               "refine": icp.to_dict() if icp else None, "icp_accepted": kept}
+               "refine": icp.to_dict() if icp else None, "icp_accepted": kept,
+               "views": consensus.to_dict() if consensus else None}
     overlays = []
     if viz_dir is not None:
         overlays = write_overlays(viz_dir, dets, rows, models_dir, progress)

@@ -37,12 +37,13 @@ from ssconv_jax.pipelines.instance_task import (
     MODEL_KEYS,
     InstanceBatches,
     dataset_object_names,
-    eval_apply,
+    instance_apply,
     instance_task,
     make_predictor,
     pose_equivariance_error,
 )
 from ssconv_jax.pipelines.pose_refine import IcpRefine
+from ssconv_jax.pipelines.pose_views import ViewConsensus
 from ssconv_jax.pipelines.run_config import check_run_fields, restore_run
 from ssconv_jax.pipelines.scaffold import checked_predictor, fill_capacities, object_index, trained_objects
 from ssconv_jax.pipelines.sensor_noise import SensorNoise
@@ -92,6 +93,10 @@ class InstanceRunConfig(ConfigMixin):
             (:class:`~ssconv_jax.pipelines.pose_refine.IcpRefine`; None: the network's poses
             as they are, the paper's protocol). Training and the validation that picks the best
             checkpoint never use it.
+        views: test-time view consensus (:class:`~ssconv_jax.pipelines.pose_views.ViewConsensus`:
+            the network on turned copies of each cloud, the medoid pose kept; before ``refine``;
+            None: one pass on the cloud as observed, the paper's protocol). Training and
+            validation never use it.
     """
 
     dataset: str | None = None
@@ -113,6 +118,7 @@ class InstanceRunConfig(ConfigMixin):
     val_fraction: float = 0.1
     eval_samples: int = 128
     refine: IcpRefine | None = None
+    views: ViewConsensus | None = None
 
     def __post_init__(self):
         check_run_fields(self)
@@ -217,7 +223,7 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
                       n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
                       overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD,
                       layout: str | None = None, test_mask: str | None = None,
-                      refine: bool | None = None):
+                      refine: bool | None = None, views: bool | None = None):
     """Score a trained run on a split (default: the run's dataset and test split).
 
     Writes ``results.json`` (summary + per-sample rows) and the BOP results CSV
@@ -240,7 +246,8 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
 
     ``refine``: refine the network's poses by ICP (the run's ``refine`` setting, or the default
     :class:`~ssconv_jax.pipelines.pose_refine.IcpRefine` if the run has none); False: the
-    network's poses as they are; None (default): as the run's config says.
+    network's poses as they are; None (default): as the run's config says. ``views`` likewise
+    for the test-time view consensus (:func:`run_views`).
     """
     check_choice("lost", lost, ("exclude", "fail"))
     if layout is not None:
@@ -276,14 +283,15 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
         counts = dict(samples.counts)
     if names is None:
         names = layout_object_names(dataset, found) if dataset is not None else {}
-    icp = run_refinement(config, refine)
-    pred = make_predictor(net, variables, n_iter=n_iter, refine=icp)
+    icp, consensus = run_refinement(config, refine), run_views(config, views)
+    pred = make_predictor(net, variables, n_iter=n_iter, refine=icp, views=consensus)
     # ICP matches against the batch's model points; otherwise evaluate_predictor's default
     dense = {"n_model_points": icp.model_points} if icp else {}
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
                              on_empty=lost, **dense)
-    res.config.update(refine=icp.to_dict() if icp else None, bop_csv=str(out_dir / csv_name),
+    res.config.update(refine=icp.to_dict() if icp else None,
+                      views=consensus.to_dict() if consensus else None, bop_csv=str(out_dir / csv_name),
                       dataset_counts=counts, layout=found,
                       masks=mask_source if found == "densefusion" else None)
     res.to_json(out_dir / RESULTS_FILE)
@@ -297,6 +305,14 @@ def run_refinement(config: InstanceRunConfig, refine: bool | None) -> IcpRefine 
     if refine is None:
         return config.refine
     return (config.refine or IcpRefine()) if refine else None
+
+
+def run_views(config: InstanceRunConfig, views: bool | None) -> ViewConsensus | None:
+    """The view consensus an evaluation or prediction applies: ``views`` None = the run's own
+    setting, False = one pass, True = the run's setting or the default :class:`ViewConsensus`."""
+    if views is None:
+        return config.views
+    return (config.views or ViewConsensus()) if views else None
 
 
 def layout_object_names(root, layout: str | None) -> dict[int, str]:
@@ -324,12 +340,16 @@ def describe_instance_eval(res, title: str) -> str:
                      + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in skipped.items()) + ")")
     if res.config.get("bop_csv"):
         lines.append(f"BOP results file: {res.config['bop_csv']}")
-    icp = res.config.get("refine")
+    icp, views = res.config.get("refine"), res.config.get("views")
+    if views:
+        lines.append(f"poses: the consensus of the network on {views['n_views']} views of each "
+                     f"cloud (turned by {views['angle_deg']:g} deg; --views none: one pass)")
     if icp:
-        alone = res.config.get("network_alone")
         lines.append(f"poses refined by ICP ({icp['iters']} iterations, best {icp['keep']:.0%} of "
-                     f"the matches)" + (f"; the network alone: {100 * alone:.1f} %" if alone is not None
-                                        else "; --refine none scores the network alone"))
+                     f"the matches); --refine none scores the poses before ICP")
+    alone = res.config.get("network_alone")
+    if alone is not None:
+        lines.append(f"the network alone (one pass, no ICP): {100 * alone:.1f} %")
     if tp.get("samples_per_s"):
         alone = res.config.get("network_alone_samples_per_s")
         lines.append(f"inference: {tp['samples_per_s']:.1f} samples/s after the first batch "
@@ -350,11 +370,14 @@ def evaluation_summary(res) -> dict:
 
 def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_iter=None,
                      which: str = "best", seed: int = 0,
-                     max_dropped_fraction: float = MAX_DROPPED_FRACTION) -> dict:
+                     max_dropped_fraction: float = MAX_DROPPED_FRACTION,
+                     views: bool | None = None) -> dict:
     """Pose of one segmented cloud: points (P, 3) metres (camera frame), rgb (P, 3) in [0, 1]
     (grey when None). The cloud is resampled to the network's N points. Returns
     {"R", "t", "R1", "t1", "obj_id", "n_points_in", "n_dropped", "time_s"} (time_s includes
     compilation; n_dropped: sampled points outside the network's grid, which do not vote).
+    ``views``: the test-time view consensus (:func:`run_views`; None: as the run's config says);
+    R1 / t1 are then those of the cloud as observed.
 
     Points outside the grid are counted by the network: more than ``max_dropped_fraction`` of
     them is a ValueError (saying how far the cloud spans, and that a cloud in millimetres needs
@@ -375,8 +398,8 @@ def predict_instance(run_dir, points, rgb=None, obj_id: int | None = None, n_ite
         obj_id = ids[0]
     oi = object_index([obj_id], ids)
     idx, _ = choose_indices(len(points), config.model.encoder.n_points, np.random.default_rng(seed))
-    run = checked_predictor(eval_apply(config.model, n_iter), variables, MODEL_KEYS,
-                            ("R", "t", "R1", "t1", "n_dropped"))
+    run = checked_predictor(instance_apply(config.model, n_iter, run_views(config, views)),
+                            variables, MODEL_KEYS, ("R", "t", "R1", "t1", "n_dropped"))
     t0 = time.time()
     out = run({"points": points[idx][None], "rgb": rgb[idx][None],
                "valid_points": np.ones((1, len(idx)), bool), "obj_index": jnp.asarray(oi)})
@@ -434,7 +457,7 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
     # a rerun demo scores its own run again: replacing its own results is what it is for
     res = evaluate_instance(run_dir, dataset=test_root, progress=progress, samples=test,
                             overwrite=True)
-    if config.refine is not None:  # the network's own share, scored on the same clouds
+    if config.refine is not None or config.views is not None:  # the network's own share
         net, variables, _ = load_instance_model(run_dir)
         alone = evaluate_predictor(make_predictor(net, variables), test, batch_size=16,
                                    n_points=config.model.encoder.n_points, progress=False)
@@ -447,7 +470,8 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
             f"equivariance of the trained network under the 23 non-identity grid rotations of the "
             f"input: max |R_Q - Q R| = {eq['R_abs']:.1e}, max |t_Q - Q t| = {eq['trans_mm']:.2e} mm")
     summary = {**evaluation_summary(res), "network_alone": res.config.get("network_alone"),
-               "refine": res.config.get("refine"), "equivariance": eq}
+               "refine": res.config.get("refine"), "views": res.config.get("views"),
+               "equivariance": eq}
     return Report(text, summary, res)
 
 

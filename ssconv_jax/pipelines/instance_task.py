@@ -30,14 +30,15 @@ from ssconv_jax.models.configs import InstancePoseConfig
 from ssconv_jax.models.heads import vote_axes
 from ssconv_jax.models.instance import InstancePoseNet
 from ssconv_jax.pipelines.pose_refine import IcpRefine, refiner
+from ssconv_jax.pipelines.pose_views import ViewConsensus, consensus_apply
 from ssconv_jax.pipelines.scaffold import StepBatches, add_model_inputs, augment, checked_predictor
 from ssconv_jax.pipelines.scaffold import eval_apply as cached_eval_apply
 from ssconv_jax.pipelines.sensor_noise import SensorNoise, sensor_noise
 from ssconv_jax.training.losses import point_matching_loss
 from ssconv_jax.training.state import TrainTask
 
-__all__ = ["MODEL_KEYS", "InstanceBatches", "dataset_object_names", "eval_apply", "instance_task",
-           "make_predictor", "pose_equivariance_error", "vote_loss"]
+__all__ = ["MODEL_KEYS", "InstanceBatches", "dataset_object_names", "eval_apply", "instance_apply",
+           "instance_task", "make_predictor", "pose_equivariance_error", "vote_loss"]
 
 MODEL_KEYS = ("points", "rgb", "valid_points", "obj_index")
 
@@ -118,14 +119,25 @@ def eval_apply(config: InstancePoseConfig, n_iter: int | None = None):
     return cached_eval_apply(InstancePoseNet, config, n_iter)
 
 
+def instance_apply(config: InstancePoseConfig, n_iter: int | None = None,
+                   views: ViewConsensus | None = None):
+    """:func:`eval_apply`, or with ``views`` its :func:`~ssconv_jax.pipelines.pose_views.consensus_apply`
+    (the same call and outputs, R and t the views' consensus)."""
+    apply = eval_apply(config, n_iter)
+    return consensus_apply(apply, views) if views is not None else apply
+
+
 def make_predictor(net: InstancePoseNet, variables, n_iter: int | None = None,
-                   refine: IcpRefine | None = None):
+                   refine: IcpRefine | None = None, views: ViewConsensus | None = None):
     """Jitted ``predict(batch) -> (R (B, 3, 3), t (B, 3))`` in eval mode (``batch`` of
     :func:`ssconv_jax.data.batching.collate`); raises CapacityOverflowError when a cloud did not
-    fit the network's capacities. With ``refine`` the network's poses are refined by ICP
-    against ``batch["model_points"]`` (:mod:`ssconv_jax.pipelines.pose_refine`)."""
+    fit the network's capacities. With ``views`` the pose is the consensus of the network on
+    turned copies of each cloud (:mod:`ssconv_jax.pipelines.pose_views`); with ``refine`` the
+    poses are then refined by ICP against ``batch["model_points"]``
+    (:mod:`ssconv_jax.pipelines.pose_refine`)."""
     object_ids = net.config.object_ids
-    run = checked_predictor(eval_apply(net.config, n_iter), variables, MODEL_KEYS, ("R", "t"))
+    run = checked_predictor(instance_apply(net.config, n_iter, views), variables, MODEL_KEYS,
+                            ("R", "t"))
     icp = refiner(refine) if refine is not None else None
 
     def predict(batch):

@@ -14,10 +14,13 @@ generate for it (:class:`BopDemoData` or :class:`NocsDemoData`).
                    of :class:`~ssconv_jax.pipelines.sensor_noise.SensorNoise`): measured on the
                    same data and seeds, 73.1 % (1000 steps, no noise) -> 76.2 % (noise) ->
                    80.0 % (noise, 1300 steps halving every 400) -> 85.6 % (this preset, the
-                   gather_scatter dataflow); then the poses are refined by ICP against the
-                   object model (:class:`~ssconv_jax.pipelines.pose_refine.IcpRefine`; the
-                   demo prints the network's own accuracy beside it). README for the
-                   fresh-clone runs.
+                   gather_scatter dataflow). At test time the pose is the consensus of the
+                   network on 5 turned views of each cloud
+                   (:class:`~ssconv_jax.pipelines.pose_views.ViewConsensus`: the MLP head is
+                   not equivariant, and its answers scatter where it is unsure), then refined
+                   by ICP against the object model
+                   (:class:`~ssconv_jax.pipelines.pose_refine.IcpRefine`); the demo prints
+                   the network's one-pass accuracy beside it. README for the fresh-clone runs.
 ``instance_gpu``   all 12 objects over the full view sphere, the paper's clouds (1024 points,
                    64^3 grid of 5 mm voxels), the equivariant head, all levels steered, 30k steps.
 ``category_cpu``   <= 15 min on 2 cores (data included): NOCS-style scenes, 256-point clouds on a
@@ -65,6 +68,7 @@ from ssconv_jax.pipelines.category_run import CategoryLoss, CategoryRunConfig
 from ssconv_jax.pipelines.driver import DemoConfig
 from ssconv_jax.pipelines.instance_run import InstanceRunConfig
 from ssconv_jax.pipelines.pose_refine import IcpRefine
+from ssconv_jax.pipelines.pose_views import ViewConsensus
 from ssconv_jax.pipelines.sensor_noise import SensorNoise
 from ssconv_jax.pipelines.tracking_run import TrackingRunConfig
 from ssconv_jax.training.config import TrainConfig
@@ -153,7 +157,7 @@ def instance_cpu() -> DemoConfig:
             head=HeadConfig(kind="mlp"), steering=SteeringConfig(levels=(0, 1), n_iter=2)),
         train=TrainConfig(steps=1400, batch_size=16, lr=0.01, decay_steps=400, log_every=25,
                           checkpoint_every=250, eval_every=250, out_dir=None),
-        eval_samples=64, refine=IcpRefine())
+        eval_samples=64, refine=IcpRefine(), views=ViewConsensus())
     data = BopDemoData(objects, n_train=250, n_test=40, workers=2,
                        synth=SynthConfig(elevation_deg=(10.0, 80.0), inplane_deg=(-30.0, 30.0)))
     return DemoConfig("cpu", run, data)

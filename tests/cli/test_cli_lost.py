@@ -1,6 +1,6 @@
-"""``ssconv-jax evaluate --lost exclude|fail`` and ``--refine icp|none``: the flags reach the
-task's evaluate, are refused for tasks without them, and the instance task takes them (no
-network is built)."""
+"""``ssconv-jax evaluate --lost exclude|fail``, ``--refine icp|none`` and ``--views
+consensus|none``: the flags reach the task's evaluate, are refused for tasks without them, and
+the instance task takes them (no network is built)."""
 
 import inspect
 import json
@@ -54,19 +54,22 @@ def test_instance_evaluate_takes_lost_and_checks_it_first(tmp_path):
         evaluate_instance(tmp_path / "no_run", lost="drop")
 
 
-def test_refine_flag_reaches_evaluate_as_a_switch(monkeypatch, tmp_path, capsys):
-    calls = []
+@pytest.mark.parametrize("flag, on, off", [("--refine", "icp", "none"),
+                                            ("--views", "consensus", "none")])
+def test_refine_and_views_flags_reach_evaluate_as_switches(monkeypatch, tmp_path, capsys, flag,
+                                                          on, off):
+    key, calls = flag[2:], []
 
     def evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True,
-                 refine=None):
-        calls.append(refine)
+                 refine=None, views=None):
+        calls.append({"refine": refine, "views": views}[key])
         return Report("toy table", {})
 
     run = toy_run(monkeypatch, tmp_path, evaluate)
-    for flags in (["--refine", "none"], ["--refine", "icp"], []):
+    for flags in ([flag, off], [flag, on], []):
         assert main(["evaluate", "--checkpoint", run, *flags]) == 0
     assert calls == [False, True, None]  # not given: the run's own setting
-    assert main(["evaluate", "--checkpoint", run, "--refine", "yes"]) == 2
-    assert "--refine" in capsys.readouterr().err
-    assert inspect.signature(registry.get_task("instance").evaluate).parameters["refine"].default is None
-    assert "refine" not in inspect.signature(registry.get_task("category").evaluate).parameters
+    assert main(["evaluate", "--checkpoint", run, flag, "yes"]) == 2
+    assert flag in capsys.readouterr().err
+    assert inspect.signature(registry.get_task("instance").evaluate).parameters[key].default is None
+    assert key not in inspect.signature(registry.get_task("category").evaluate).parameters

@@ -26,6 +26,7 @@ from ssconv_jax.pipelines.instance_run import (
 )
 from ssconv_jax.pipelines.instance_task import InstanceBatches, dataset_object_names, vote_loss
 from ssconv_jax.pipelines.pose_refine import IcpRefine
+from ssconv_jax.pipelines.pose_views import ViewConsensus
 from ssconv_jax.pipelines.registry import get_task
 from ssconv_jax.pipelines.run_config import apply_overrides
 from ssconv_jax.pipelines.scaffold import augment
@@ -196,9 +197,11 @@ def test_evaluate_writes_per_dataset_and_split_with_dataset_names(runs, foreign)
         spec.evaluate(run_dir, objects=(5,), which="latest", progress=False)
 
 
-def test_evaluate_refines_by_icp_when_asked_and_says_so(runs, foreign, tmp_path):
+def test_evaluate_refines_by_icp_and_takes_view_consensus_when_asked_and_says_so(runs, foreign,
+                                                                               tmp_path):
     """refine=True: the network's poses refined by ICP (the setting is recorded and printed);
-    False: exactly the network's poses; the run's own setting (none here) by default."""
+    False: exactly the network's poses; the run's own setting (none here) by default. views=True
+    likewise for the view consensus."""
     run_dir = runs["full"]
     kw = dict(dataset=str(foreign), split="test", which="latest", progress=False, batch_size=1)
     plain = evaluate_instance(run_dir, out_dir=tmp_path / "plain", refine=False, **kw)
@@ -213,6 +216,13 @@ def test_evaluate_refines_by_icp_when_asked_and_says_so(runs, foreign, tmp_path)
     moved = [np.abs(np.asarray(a["t"]) - np.asarray(b["t"])).max()
              for a, b in zip(plain.rows, icp.rows, strict=True)]
     assert max(moved) > 1e-4  # ICP moved some pose (a 4-step network is far from the surface)
+    voted = evaluate_instance(run_dir, out_dir=tmp_path / "views", views=True, **kw)
+    assert plain.config["views"] is None and voted.config["views"] == ViewConsensus().to_dict()
+    assert "consensus of the network on 5 views" in describe_instance_eval(voted, "t")
+    assert "consensus" not in describe_instance_eval(plain, "t")
+    turned = [np.abs(np.asarray(a["R"]) - np.asarray(b["R"])).max()
+              for a, b in zip(plain.rows, voted.rows, strict=True)]
+    assert max(turned) > 1e-4  # some cloud's pose came from a turned view
 
 
 def test_evaluate_counts_lost_detections(runs, foreign, tmp_path):

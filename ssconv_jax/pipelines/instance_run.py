@@ -342,8 +342,10 @@ def describe_instance_eval(res, title: str) -> str:
         lines.append(f"BOP results file: {res.config['bop_csv']}")
     icp, views = res.config.get("refine"), res.config.get("views")
     if views:
+        before = res.config.get("before_icp")
         lines.append(f"poses: the consensus of the network on {views['n_views']} views of each "
-                     f"cloud (turned by {views['angle_deg']:g} deg; --views none: one pass)")
+                     f"cloud (turned by {views['angle_deg']:g} deg; --views none: one pass)"
+                     + (f": {100 * before:.1f} % before ICP" if before is not None else ""))
     if icp:
         lines.append(f"poses refined by ICP ({icp['iters']} iterations, best {icp['keep']:.0%} of "
                      f"the matches); --refine none scores the poses before ICP")
@@ -457,12 +459,17 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
     # a rerun demo scores its own run again: replacing its own results is what it is for
     res = evaluate_instance(run_dir, dataset=test_root, progress=progress, samples=test,
                             overwrite=True)
-    if config.refine is not None or config.views is not None:  # the network's own share
+    if config.refine is not None or config.views is not None:  # each step's share
         net, variables, _ = load_instance_model(run_dir)
+        n_points = config.model.encoder.n_points
         alone = evaluate_predictor(make_predictor(net, variables), test, batch_size=16,
-                                   n_points=config.model.encoder.n_points, progress=False)
+                                   n_points=n_points, progress=False)
         res.config["network_alone"] = alone.mean_accuracy
         res.config["network_alone_samples_per_s"] = alone.throughput.get("samples_per_s")
+        if config.refine is not None and config.views is not None:
+            voted = evaluate_predictor(make_predictor(net, variables, views=config.views), test,
+                                       batch_size=16, n_points=n_points, progress=False)
+            res.config["before_icp"] = voted.mean_accuracy
     # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
     equi = trained_equivariance(run_dir, n_samples=16, samples=test)
     eq = {k: v for k, v in equi.items() if k != "per_rotation"}
@@ -470,6 +477,7 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
             f"equivariance of the trained network under the 23 non-identity grid rotations of the "
             f"input: max |R_Q - Q R| = {eq['R_abs']:.1e}, max |t_Q - Q t| = {eq['trans_mm']:.2e} mm")
     summary = {**evaluation_summary(res), "network_alone": res.config.get("network_alone"),
+               "before_icp": res.config.get("before_icp"),
                "refine": res.config.get("refine"), "views": res.config.get("views"),
                "equivariance": eq}
     return Report(text, summary, res)

@@ -223,6 +223,11 @@ def test_evaluate_refines_by_icp_and_takes_view_consensus_when_asked_and_says_so
     turned = [np.abs(np.asarray(a["R"]) - np.asarray(b["R"])).max()
               for a, b in zip(plain.rows, voted.rows, strict=True)]
     assert max(turned) > 1e-4  # some cloud's pose came from a turned view
+    # the demo's lines: each step's share, scored on the same clouds
+    icp.config.update(views=ViewConsensus().to_dict(), before_icp=0.75, network_alone=0.5)
+    text = describe_instance_eval(icp, "t")
+    assert "5 views of each cloud (turned by 15 deg; --views none: one pass): 75.0 % before ICP" in text
+    assert "the network alone (one pass, no ICP): 50.0 %" in text
 
 
 def test_evaluate_counts_lost_detections(runs, foreign, tmp_path):

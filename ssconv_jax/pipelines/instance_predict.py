@@ -10,8 +10,9 @@ masks (:mod:`ssconv_jax.data.io.frames`), no ground truth needed, in one compile
     poses.json                       {"summary", "rows": one per detection: scene_id, im_id,
                                      obj_id, gt_id, predicted, R, t_m, R1, t1_m, n_points_in,
                                      n_points_dropped, time_s, [R_gt, t_gt_m], and with ICP
-                                     (the run's ``refine``): R_net, t_net_m (the network's
-                                     pose) and icp_accepted}
+                                     (the run's ``refine``): R_net, t_net_m (the pose
+                                     before ICP: the network's, or with the run's ``views``
+                                     their consensus) and icp_accepted}
     viz_dir/<scene>_<im>.png         with ``viz_dir``: per image, every object drawn
                                      (:func:`ssconv_jax.data.synth.overlay.overlay_pose`)
 

@@ -285,11 +285,9 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
         names = layout_object_names(dataset, found) if dataset is not None else {}
     icp, consensus = run_refinement(config, refine), run_views(config, views)
     pred = make_predictor(net, variables, n_iter=n_iter, refine=icp, views=consensus)
-    # ICP matches against the batch's model points; otherwise evaluate_predictor's default
-    dense = {"n_model_points": icp.model_points} if icp else {}
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
-                             on_empty=lost, **dense)
+                             on_empty=lost, **_model_draw(icp))
     res.config.update(refine=icp.to_dict() if icp else None,
                       views=consensus.to_dict() if consensus else None, bop_csv=str(out_dir / csv_name),
                       dataset_counts=counts, layout=found,
@@ -297,6 +295,14 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     res.to_json(out_dir / RESULTS_FILE)
     res.write_bop_csv(out_dir / csv_name)
     return res
+
+
+def _model_draw(icp: IcpRefine | None) -> dict:
+    """evaluate_predictor's ``n_model_points`` for an evaluation with ``icp``: ICP matches
+    against the batch's model points; otherwise its default. The batches draw each cloud's
+    points and then its model points from one generator, so scores meant for the same clouds
+    must draw the same number of model points."""
+    return {"n_model_points": icp.model_points} if icp else {}
 
 
 def run_refinement(config: InstanceRunConfig, refine: bool | None) -> IcpRefine | None:
@@ -461,14 +467,14 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
                             overwrite=True)
     if config.refine is not None or config.views is not None:  # each step's share
         net, variables, _ = load_instance_model(run_dir)
-        n_points = config.model.encoder.n_points
-        alone = evaluate_predictor(make_predictor(net, variables), test, batch_size=16,
-                                   n_points=n_points, progress=False)
+        same = {"batch_size": 16, "n_points": config.model.encoder.n_points, "progress": False,
+                **_model_draw(config.refine)}  # the clouds of the evaluation above
+        alone = evaluate_predictor(make_predictor(net, variables), test, **same)
         res.config["network_alone"] = alone.mean_accuracy
         res.config["network_alone_samples_per_s"] = alone.throughput.get("samples_per_s")
         if config.refine is not None and config.views is not None:
             voted = evaluate_predictor(make_predictor(net, variables, views=config.views), test,
-                                       batch_size=16, n_points=n_points, progress=False)
+                                       **same)
             res.config["before_icp"] = voted.mean_accuracy
     # 16 clouds = the evaluation batch shape: no recompilation; the test split is read once
     equi = trained_equivariance(run_dir, n_samples=16, samples=test)

@@ -32,7 +32,11 @@ def test_predict_with_the_demo_weights_poses_the_demo_objects(tmp_path, capsys):
     out = tmp_path / "pred"
     assert main(["predict", "--checkpoint", "demo", "--dataset", str(root), "--split", "test",
                  "--out", str(out), "--quiet"]) == 0
-    rows = json.load(open(out / "poses.json"))["rows"]
+    poses = json.load(open(out / "poses.json"))
+    rows = poses["rows"]
+    # the shipped run config carries the demo preset's test-time steps
+    assert poses["summary"]["views"] == instance_cpu().run.views.to_dict()
+    assert poses["summary"]["refine"] == instance_cpu().run.refine.to_dict()
     info = json.load(open(root / "models" / "models_info.json"))
     assert sorted({r["obj_id"] for r in rows}) == sorted(objects)
     correct = []
@@ -48,5 +52,5 @@ def test_predict_with_the_demo_weights_poses_the_demo_objects(tmp_path, capsys):
         else:
             err = np.mean(np.linalg.norm(est - gt, axis=-1))
         correct.append(err < 0.1 * entry["diameter"] / 1000.0)
-    # the demo scores ~75 % ADD(-S) on its own test frames; on these 12, well above chance
+    # the demo scores ~90 % ADD(-S) on its own test frames; on these 12, well above chance
     assert np.mean(correct) >= 0.5, correct

@@ -43,8 +43,14 @@ def interrupted_main(argv, at_step: int) -> tuple[int, str]:
         return original(self, step)
 
     err = io.StringIO()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(StepBatches, "__call__", batches)
-        mp.setattr(sys, "stderr", err)
-        rc = main(argv)
+    # a process started in the background by a shell without job control inherits SIGINT
+    # ignored (Python then installs no KeyboardInterrupt handler): restore Python's own here
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(StepBatches, "__call__", batches)
+            mp.setattr(sys, "stderr", err)
+            rc = main(argv)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     return rc, err.getvalue()

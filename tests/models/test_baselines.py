@@ -89,9 +89,11 @@ def test_masked_dense_network_equals_sparse_network_at_active_sites(dense, spars
     assert max(float(np.abs(x - y).max()) for x, y in zip(a, c, strict=True)) > 1e-2
 
 
+# ss (~15 s) is --runslow: the SS network's grid-rotation check of the default run is
+# tests/nn/test_layers.py (eval and train mode); sp is the control (~9 s): the check can fail
 @pytest.mark.parametrize("variant, equivariant", [
-    ("ss", True), ("st", True),
-    pytest.param("sp", False, marks=pytest.mark.slow)])  # the control (~9 s): the check can fail
+    pytest.param("ss", True, marks=pytest.mark.slow), ("st", True),
+    pytest.param("sp", False, marks=pytest.mark.slow)])
 def test_grid_rotation_equivariance(variant, equivariant):
     v, apply = _net(variant)
     err = equivariance_error(lambda x: tuple(apply(v, x)), _batch(), ROTS)

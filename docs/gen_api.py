@@ -41,6 +41,8 @@ MODULES = [
     ("ssconv_jax.metrics.tracking", "tracking metrics (6-PACK protocol)"),
     ("ssconv_jax.pipelines.instance_task", "instance-level pose: batches, task, predictor"),
     ("ssconv_jax.pipelines.instance_run", "instance-level pose: run configs and commands"),
+    ("ssconv_jax.pipelines.pose_views", "test-time view consensus of instance poses"),
+    ("ssconv_jax.pipelines.pose_refine", "test-time ICP refinement of instance poses"),
     ("ssconv_jax.pipelines.category_task", "category-level pose + size: samples, batches, task, predictor"),
     ("ssconv_jax.pipelines.tracking_task", "category-level tracking (6-PACK protocol)"),
     ("ssconv_jax.pipelines.category_run", "category-level pose + size: run config and commands"),

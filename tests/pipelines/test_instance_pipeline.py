@@ -257,6 +257,11 @@ def test_predict_from_an_rgbd_frame(runs, foreign):
     R = np.asarray(out["R"])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     assert np.linalg.norm(out["t"]) > 0.2  # in front of the camera, metres
+    voted = predict_instance(runs["full"], points, rgb, obj_id=10, which="latest", views=True)
+    np.testing.assert_allclose(voted["R1"], out["R1"], atol=1e-6)  # stage 1 of the cloud itself
+    Rv = np.asarray(voted["R"])
+    np.testing.assert_allclose(Rv @ Rv.T, np.eye(3), atol=1e-4)
+    assert np.linalg.norm(np.asarray(voted["t"]) - np.asarray(out["t"])) < 0.05
     with pytest.raises(ValueError, match="obj_id"):
         predict_instance(runs["full"], points, rgb, obj_id=5, which="latest")
 

@@ -305,20 +305,24 @@ def _model_draw(icp: IcpRefine | None) -> dict:
     return {"n_model_points": icp.model_points} if icp else {}
 
 
+def _switched(saved, on: bool | None, default):
+    """A test-time step as a call asks for it: ``on`` None = the run's ``saved`` setting,
+    False = off (None), True = the saved setting or ``default()``."""
+    if on is None:
+        return saved
+    return (saved or default()) if on else None
+
+
 def run_refinement(config: InstanceRunConfig, refine: bool | None) -> IcpRefine | None:
     """The refinement an evaluation applies: ``refine`` None = the run's own setting, False =
     none, True = the run's setting or the default :class:`IcpRefine`."""
-    if refine is None:
-        return config.refine
-    return (config.refine or IcpRefine()) if refine else None
+    return _switched(config.refine, refine, IcpRefine)
 
 
 def run_views(config: InstanceRunConfig, views: bool | None) -> ViewConsensus | None:
     """The view consensus an evaluation or prediction applies: ``views`` None = the run's own
     setting, False = one pass, True = the run's setting or the default :class:`ViewConsensus`."""
-    if views is None:
-        return config.views
-    return (config.views or ViewConsensus()) if views else None
+    return _switched(config.views, views, ViewConsensus)
 
 
 def layout_object_names(root, layout: str | None) -> dict[int, str]:

@@ -135,12 +135,13 @@ class consensus_apply:  # noqa: N801 - used like the jitted function it wraps
         points, valid = jnp.asarray(points, jnp.float32), jnp.asarray(valid, bool)
         # a NaN point is the network's to drop and count; it must not move the centroid here
         finite = valid & jnp.all(jnp.isfinite(points), -1)
-        turned, c = turn_clouds(jnp.where(finite[..., None], points, 0.0), finite, self.rotations)
+        clean = jnp.where(finite[..., None], points, 0.0)
+        turned, c = turn_clouds(clean, finite, self.rotations)
         outs = [self.apply(variables, points, rgb, valid, obj_index, *rest)]
         outs += [self.apply(variables, jnp.where(finite[..., None], p, points), rgb, valid,
                             obj_index, *rest) for p in turned[1:]]
         R, t, view = _turn_back_and_pick(
             jnp.stack([o["R"] for o in outs]), jnp.stack([o["t"] for o in outs]),
-            self.rotations, c, jnp.where(finite[..., None], points, 0.0), finite,
-            jnp.stack([o["overflow"] for o in outs]), truncate=float(self.views.truncate_m))
+            self.rotations, c, clean, finite, jnp.stack([o["overflow"] for o in outs]),
+            truncate=float(self.views.truncate_m))
         return {**outs[0], "R": R, "t": t, "view": view}

@@ -18,6 +18,15 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 
+# Compilation is most of this suite's time (many tiny networks, each run a few times), and
+# XLA's backend (LLVM) optimisation is most of a compilation, so the tests compile with it off:
+# the same computations, less optimised machine code. XLA_FLAGS that set the level win (e.g.
+# --xla_backend_optimization_level=3 tests the code as users run it); subprocesses inherit it.
+_FLAGS = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _FLAGS:
+    os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0".strip()
+
+
 def pytest_unconfigure(config):
     if _OWN_CACHE is not None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)

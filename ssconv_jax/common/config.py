@@ -32,12 +32,19 @@ from typing import Any
 import numpy as np
 import yaml
 
-__all__ = ["KEY_CONVERSIONS", "ConfigError", "ConfigMixin", "config_from_dict", "config_to_dict",
-           "load_mapping", "rename_keys"]
+__all__ = ["KEY_CONVERSIONS", "ConfigError", "ConfigMixin", "check_min_int", "config_from_dict",
+           "config_to_dict", "load_mapping", "rename_keys"]
 
 
 class ConfigError(ValueError):
     """A config key or value is invalid; the message starts with ``Class.field``."""
+
+
+def check_min_int(where: str, value, minimum: int) -> None:
+    """ConfigError ``"<where>: must be an integer >= <minimum>, got <value>"`` unless ``value`` is
+    an int (not a bool) of at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{where}: must be an integer >= {minimum}, got {value!r}")
 
 
 def _hints(cls) -> dict[str, Any]:

@@ -17,7 +17,7 @@ import functools
 
 import jax
 
-from ssconv_jax.common.config import ConfigError, ConfigMixin
+from ssconv_jax.common.config import ConfigError, ConfigMixin, check_min_int
 from ssconv_jax.core.registration import ICP_METRICS, icp_refine
 
 __all__ = ["IcpRefine", "refiner"]
@@ -45,14 +45,10 @@ class IcpRefine(ConfigMixin):
     max_rotation_deg: float = 30.0
 
     def __post_init__(self):
-        if isinstance(self.iters, bool) or not isinstance(self.iters, int) or self.iters < 1:
-            raise ConfigError(f"IcpRefine.iters: must be an integer >= 1, got {self.iters!r}")
+        check_min_int("IcpRefine.iters", self.iters, 1)
         if not 0.0 < self.keep <= 1.0:
             raise ConfigError(f"IcpRefine.keep: must be in (0, 1], got {self.keep!r}")
-        if isinstance(self.model_points, bool) or not isinstance(self.model_points, int) \
-                or self.model_points < 3:
-            raise ConfigError(f"IcpRefine.model_points: must be an integer >= 3, got "
-                              f"{self.model_points!r}")
+        check_min_int("IcpRefine.model_points", self.model_points, 3)
         if not 0.0 < self.max_rotation_deg <= 180.0:
             raise ConfigError(f"IcpRefine.max_rotation_deg: must be in (0, 180], got "
                               f"{self.max_rotation_deg!r}")

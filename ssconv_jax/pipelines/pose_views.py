@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax.common.config import ConfigError, ConfigMixin
+from ssconv_jax.common.config import ConfigError, ConfigMixin, check_min_int
 from ssconv_jax.core.reductions import masked_mean
 
 __all__ = ["ViewConsensus", "consensus_apply", "pose_medoid", "turn_clouds", "view_rotations"]
@@ -52,8 +52,7 @@ class ViewConsensus(ConfigMixin):
     truncate_m: float = 0.02
 
     def __post_init__(self):
-        if isinstance(self.n_views, bool) or not isinstance(self.n_views, int) or self.n_views < 2:
-            raise ConfigError(f"ViewConsensus.n_views: must be an integer >= 2, got {self.n_views!r}")
+        check_min_int("ViewConsensus.n_views", self.n_views, 2)
         if not 0.0 < self.angle_deg <= 90.0:
             raise ConfigError(f"ViewConsensus.angle_deg: must be in (0, 90], got {self.angle_deg!r}")
         if not self.truncate_m > 0.0:

@@ -20,6 +20,7 @@ and the summary ``n_lost``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -27,10 +28,12 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from ssconv_jax.common.inflight import check_in_flight, in_flight_map, seconds_after_first
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.batching import BatchIterator
 from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES
@@ -229,6 +232,24 @@ def _score_sample(sample, R, t, k: float) -> dict:
             "t_err_m": float(metrics.translation_error(t, t_gt))}
 
 
+class _Label(NamedTuple):
+    """What scoring a sample and its row need (the cloud is dropped)."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    gt_id: int
+    symmetric: bool
+    diameter: float
+    R: np.ndarray
+    t: np.ndarray
+    model_points: np.ndarray
+
+
+def _label(sample) -> _Label:
+    return _Label(*(getattr(sample, f) for f in _Label._fields))
+
+
 def _row(sample, **fields) -> dict:
     row = {"scene_id": int(sample.scene_id), "im_id": int(sample.im_id),
            "obj_id": int(sample.obj_id), "gt_id": int(sample.gt_id),
@@ -242,7 +263,7 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
                        batch_size: int = 8, n_points: int = 1024, n_model_points: int = 500,
                        seed: int = 0, progress: bool = True, k: float = 0.1,
                        on_empty: str = "raise", names: Mapping[int, str] | None = None,
-                       rot_tol: float = 1e-2) -> EvalResult:
+                       rot_tol: float = 1e-2, in_flight: int = 1) -> EvalResult:
     """Score ``predict_fn`` on every sample once.
 
     Args:
@@ -266,13 +287,21 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
             estimate). "exclude" and "fail" need a reader (index and ``model()``).
         names: object names of the table (LineMOD names by default).
         rot_tol: predict_fn's R must satisfy |R R^T - I| <= rot_tol and det R > 0.
+        in_flight: batches ``predict_fn`` works on at once, on threads
+            (:func:`~ssconv_jax.common.inflight.in_flight_map`; ``predict_fn`` must then be
+            thread-safe, as a jitted function is). The first batch runs alone. The library's
+            own evaluations pass :data:`~ssconv_jax.common.inflight.DEFAULT_IN_FLIGHT`.
 
     Returns:
         :class:`EvalResult`. Its ``throughput`` has ``predict_s`` (total predictor seconds,
-        including turning jax outputs into numpy, which waits for the device), ``first_batch_s``
-        (includes jit compilation), ``samples_per_s`` (valid samples per predictor second,
-        excluding the first batch; None with a single batch), ``samples_per_s_with_first``,
-        ``n_batches`` and ``wall_s`` (the whole evaluation: reading, predicting, scoring).
+        including turning jax outputs into numpy, which waits for the device; with
+        ``in_flight > 1`` the calls overlap, so this sums latencies), ``first_batch_s``
+        (includes jit compilation), ``samples_per_s`` (valid samples after the first batch per
+        second: of predictor time with ``in_flight=1``; with ``in_flight > 1`` per second from
+        the end of the first batch to the end of the last to finish, the batch building done
+        meanwhile included, the scoring done after; None with a single batch),
+        ``samples_per_s_with_first`` (over ``predict_s``), ``in_flight``, ``n_batches`` and
+        ``wall_s`` (the whole evaluation: reading, predicting, scoring).
 
     Raises:
         ValueError: an empty dataset or bad arguments (naming the argument), or a predict_fn
@@ -292,15 +321,17 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
     if n == 0:
         raise ValueError("samples_or_dataset: empty (no sample to evaluate)")
     batch_size = int(batch_size)
-
+    in_flight = check_in_flight(in_flight)
 
     slots: dict[int, dict] = {}  # dataset index -> row
     skipped: list[tuple] = []
-    batch_times: list[tuple[float, int]] = []  # (seconds, valid rows) per predicted batch
-    n_correct = 0
+    batch_done: list[tuple] = []  # (Done of the batch's call, valid rows) per predicted batch
     t_start = time.perf_counter()
     bar = tqdm(total=n, desc="evaluate", unit="sample", disable=not progress)
-    try:
+
+    def batches():
+        """(chunk, where, batch) of every batch with a sample to predict; the lost samples'
+        rows are written on the way (the progress bar counts them here)."""
         for b, start in enumerate(range(0, n, batch_size)):
             chunk, where = [], []  # the samples of this batch and their dataset indices
             for i in range(start, min(start + batch_size, n)):
@@ -315,29 +346,38 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
                         skipped.append(info)
                     else:
                         slots[i] = _failed_row(samples, i, info, exc)
+            bar.update(min(start + batch_size, n) - start - len(chunk))
             if chunk:
-                batch = next(BatchIterator(chunk, batch_size, n_points, n_model_points, seed=seed,
-                                           shuffle=False, drop_last=False).epoch(b))
-                t0 = time.perf_counter()
-                R, t, score = _unpack_prediction(predict_fn(batch), batch_size)
-                dt = time.perf_counter() - t0
+                yield chunk, where, next(BatchIterator(chunk, batch_size, n_points, n_model_points,
+                                                       seed=seed, shuffle=False,
+                                                       drop_last=False).epoch(b))
+
+    def predict(spec):
+        return _unpack_prediction(predict_fn(spec[2]), batch_size)
+
+    # scored after all batches are predicted, so that scoring does not take a core from the
+    # predictor (ADD-S's nearest neighbours cost ~2 ms a sample); only the labels are kept
+    predicted: list[tuple] = []  # (dataset index, label, R, t, score, seconds)
+    try:
+        with contextlib.closing(in_flight_map(predict, batches(), in_flight)) as done:
+            for call in done:
+                (chunk, where, batch), (R, t, score), dt, _ = call
                 _check_prediction(R, t, score, batch, rot_tol)
-                batch_times.append((dt, len(chunk)))
-                for j, (i, s) in enumerate(zip(where, chunk, strict=True)):
-                    slots[i] = _row(s, **_score_sample(s, R[j], t[j], k), R=R[j], t=t[j],
-                                    score=1.0 if score is None else float(score[j]),
-                                    time=dt / len(chunk), predicted=True)
-                    n_correct += slots[i]["correct"]
-            bar.update(min(start + batch_size, n) - start)
-            if slots:
-                bar.set_postfix(acc=f"{n_correct / len(slots):.3f}")
+                batch_done.append((call, len(chunk)))
+                predicted += [(i, _label(s), R[j], t[j], 1.0 if score is None else float(score[j]),
+                               dt / len(chunk)) for j, (i, s) in enumerate(zip(where, chunk, strict=True))]
+                bar.update(len(chunk))
     finally:
         bar.close()
+    for i, s, R, t, score, dt in tqdm(predicted, desc="score", unit="sample", leave=False,
+                                      disable=not progress or len(predicted) < 2000):
+        slots[i] = _row(s, **_score_sample(s, R, t, k), R=R, t=t, score=score, time=dt,
+                        predicted=True)
     if not slots:
         raise ValueError("samples_or_dataset: every sample was skipped (empty masks); nothing "
                          "to evaluate")
     rows = [slots[i] for i in sorted(slots)]
-    throughput = _throughput(batch_times, time.perf_counter() - t_start)
+    throughput = _throughput(batch_done, time.perf_counter() - t_start, in_flight)
     scored = [r for r in rows if r["predicted"] or on_empty == "fail"]
     if not scored:
         raise ValueError(f"samples_or_dataset: all {len(rows)} samples were lost (no valid depth "
@@ -387,17 +427,18 @@ def format_eval_table(per_object: Mapping, rows: Sequence[Mapping],
     return "\n".join(lines)
 
 
-def _throughput(batch_times: Sequence[tuple[float, int]], wall_s: float) -> dict:
-    secs = [s for s, _ in batch_times]
-    counts = [c for _, c in batch_times]
-    total, n_total = float(sum(secs)), int(sum(counts))
-    rest_s, rest_n = float(sum(secs[1:])), int(sum(counts[1:]))
+def _throughput(batch_done: Sequence[tuple], wall_s: float, in_flight: int) -> dict:
+    """The ``throughput`` dict of :func:`evaluate_predictor` from (Done, valid rows) per batch."""
+    calls = [d for d, _ in batch_done]
+    counts = [c for _, c in batch_done]
+    total, n_total = float(sum(d.seconds for d in calls)), int(sum(counts))
+    rest_n, rest_s = int(sum(counts[1:])), seconds_after_first(calls, in_flight)
     return {
-        "n_batches": len(secs), "n_predicted": n_total, "predict_s": total,
-        "first_batch_s": secs[0] if secs else None,
+        "n_batches": len(calls), "n_predicted": n_total, "predict_s": total,
+        "first_batch_s": calls[0].seconds if calls else None,
         "samples_per_s": rest_n / rest_s if rest_n and rest_s > 0 else None,
         "samples_per_s_with_first": n_total / total if n_total and total > 0 else None,
-        "wall_s": float(wall_s),
+        "in_flight": in_flight, "wall_s": float(wall_s),
     }
 
 

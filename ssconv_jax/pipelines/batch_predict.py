@@ -9,6 +9,7 @@ so the network compiles once for the whole call.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -16,6 +17,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT, in_flight_map
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.pipelines.scaffold import checked_predictor, object_index
 
@@ -50,41 +52,47 @@ def detection_batch(dets, obj_index, ids, n: int, batch_size: int, seed: int) ->
 def predict_in_batches(detections: Sequence, rows: list[dict], apply, variables, model_keys,
                        out_keys, object_ids, n_points: int, fill: Callable[[dict, int], dict], *,
                        batch_size: int = 16, seed: int = 0, progress: bool = True,
-                       units_hint: str = "depth_scale?") -> dict:
+                       units_hint: str = "depth_scale?", in_flight: int = DEFAULT_IN_FLIGHT) -> dict:
     """Run ``apply`` (a cached jitted eval apply, :func:`~ssconv_jax.pipelines.scaffold.eval_apply`)
     over the detections that are not ``lost``, ``batch_size`` at a time, and update
     ``rows[i]`` (one dict per detection) with ``predicted=True``, ``fill(out, j)`` (the fields
     of row j of the batch's outputs ``out_keys``), ``n_points_dropped`` and ``time_s``.
+    ``in_flight`` batches run at once (:func:`~ssconv_jax.common.inflight.in_flight_map`).
 
     Returns {"rows", "compilations": times ``apply`` compiled during the call,
-    "first_batch_s", "predict_s"}; warns when more than :data:`MAX_DROPPED_FRACTION` of some
-    detections' points fell outside the grid (``units_hint`` says what to check)."""
+    "first_batch_s", "predict_s" (seconds of the whole loop, first batch included)}; warns when more
+    than :data:`MAX_DROPPED_FRACTION` of some detections' points fell outside the grid
+    (``units_hint`` says what to check)."""
     if int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size: must be a positive integer, got {batch_size!r}")
     run = checked_predictor(apply, variables, model_keys, tuple(out_keys) + ("n_dropped",))
     todo = [i for i, d in enumerate(detections) if not d.lost]
     index = object_index([detections[i].obj_id for i in todo], object_ids) if todo else []
     before, times = apply._cache_size(), []
-    bar = tqdm(total=len(todo), desc="predict", unit="object", disable=not progress)
-    try:
+
+    def batches():  # built on this thread; each detection's draw is its own (module docstring)
         for start in range(0, len(todo), batch_size):
             ids = todo[start:start + batch_size]
-            batch = detection_batch([detections[i] for i in ids], index[start:start + batch_size],
-                                    ids, n_points, batch_size, seed)
-            t0 = time.perf_counter()
-            out = run(batch)
-            dt = time.perf_counter() - t0
-            times.append(dt)
-            for j, i in enumerate(ids):
-                rows[i].update(predicted=True, **fill(out, j),
-                               n_points_dropped=int(out["n_dropped"][j]), time_s=dt / len(ids))
-            bar.update(len(ids))
+            yield ids, detection_batch([detections[i] for i in ids], index[start:start + batch_size],
+                                       ids, n_points, batch_size, seed)
+
+    bar = tqdm(total=len(todo), desc="predict", unit="object", disable=not progress)
+    t_start = time.perf_counter()
+    try:
+        with contextlib.closing(in_flight_map(lambda b: run(b[1]), batches(), in_flight)) as done:
+            for (ids, _), out, dt, _ in done:
+                times.append(dt)
+                for j, i in enumerate(ids):
+                    rows[i].update(predicted=True, **fill(out, j),
+                                   n_points_dropped=int(out["n_dropped"][j]), time_s=dt / len(ids))
+                bar.update(len(ids))
     finally:
         bar.close()
+    loop_s = time.perf_counter() - t_start
     far = sum(r["n_points_dropped"] > MAX_DROPPED_FRACTION * n_points for r in rows if r["predicted"])
     if far:
         warnings.warn(f"{far} of {len(todo)} objects had more than {MAX_DROPPED_FRACTION:.0%} of "
                       f"their sampled points outside the network's grid: their poses are guesses "
                       f"({units_hint})", stacklevel=3)
     return {"rows": rows, "compilations": apply._cache_size() - before,
-            "first_batch_s": times[0] if times else None, "predict_s": float(sum(times))}
+            "first_batch_s": times[0] if times else None, "predict_s": loop_s}

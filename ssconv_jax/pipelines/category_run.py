@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ssconv_jax.common.config import ConfigError, ConfigMixin
+from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.readers.nocs import NOCS_SUBSETS
 from ssconv_jax.data.readers.nocs_detections import detected_objects
@@ -229,7 +230,7 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
                       out_dir=None, progress: bool = True, which: str = "best",
                       n_iter: int | None = None, batch_size: int = 16, samples=None,
                       iou_method: str = "exact", overwrite: bool = False, detections=None,
-                      allow_pickle: bool = False) -> dict:
+                      allow_pickle: bool = False, in_flight: int = DEFAULT_IN_FLIGHT) -> dict:
     """Score a trained category run on a NOCS split (default: the run's dataset and test split)
     with the NOCS protocol. Instances: the ground-truth masks and classes with score 1, or with
     ``detections`` (a folder of Mask R-CNN result pickles, ``results_*.pkl``: pickles, so only
@@ -240,7 +241,8 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
     image the NOCS result dict, which ``ssconv-jax score`` and other tools re-score) into
     ``out_dir`` (default: :func:`~ssconv_jax.pipelines.driver.eval_folder`); results already
     there are replaced only with ``overwrite`` (else FileExistsError, before anything is
-    computed). Returns {"eval", "legacy", "table", "legacy_table", "summary"}."""
+    computed). ``in_flight``: batches predicted at once (1: one after the other). Returns
+    {"eval", "legacy", "table", "legacy_table", "summary"}."""
     model, variables, config = load_category_model(run_dir, which)
     want = trained_objects(objects, model.object_ids, run_dir)
     dataset = dataset or config.dataset
@@ -264,7 +266,7 @@ def evaluate_category(run_dir, *, dataset=None, split: str | None = None, object
         raise ValueError(f"dataset: no test instance of the classes {sorted(want)}")
     pred = make_category_predictor(model, variables, n_iter)
     results, seconds = predict_frames(pred, samples, model.object_ids, model.encoder.n_points, batch_size,
-                                      progress=progress, frames=frames)
+                                      progress=progress, frames=frames, in_flight=in_flight)
     ev = evaluate_nocs(results, iou_method=iou_method)
     legacy = evaluate_nocs(results, iou_method="legacy")
     timed = max(len(samples) - batch_size, 1)

@@ -11,9 +11,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
-import time
 from dataclasses import dataclass
 
 import jax
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT, in_flight_map, seconds_after_first
 from ssconv_jax.core.reductions import masked_mean
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.data.readers.nocs import NocsDataset, instance_points, is_nocs_symmetric, read_gt_json
@@ -341,24 +342,36 @@ def detection_samples(objects) -> list[CategorySample]:
 
 
 def predict_frames(predict, samples, object_ids, n_points: int, batch_size: int = 16,
-                   seed: int = 0, progress: bool = True, frames=None):
+                   seed: int = 0, progress: bool = True, frames=None,
+                   in_flight: int = DEFAULT_IN_FLIGHT):
     """Predict every sample (padding the last batch) and group them per image into the NOCS
     result dicts: gt_* from the frame's ``_gt.json``, pred_* with the sample's ``score`` (1
     for ground-truth masks; the detector's for :func:`detection_samples`). ``frames``: image
-    prefixes to include even without a sample (their ground truth is then missed). Returns
-    (results, seconds of prediction)."""
+    prefixes to include even without a sample (their ground truth is then missed).
+    ``in_flight``: batches predicted at once (:func:`~ssconv_jax.common.inflight.in_flight_map`;
+    ``predict`` must be thread-safe). Returns (results, seconds of prediction after the first
+    batch: :func:`~ssconv_jax.common.inflight.seconds_after_first`)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 5]))
-    preds, seconds = [], 0.0
-    for i in tqdm(range(0, len(samples), batch_size), desc="predicting", disable=not progress,
-                  leave=False):
-        chunk = samples[i:i + batch_size]
-        ex = [make_category_example(s, rng, n_points) for s in chunk]
-        pad = batch_size - len(ex)
-        ex = ex + [dict(ex[0], valid=np.bool_(False)) for _ in range(pad)]
-        t0 = time.perf_counter()
-        out = predict(collate_examples(ex, object_ids))
-        seconds += time.perf_counter() - t0 if i else 0.0  # the first batch compiles
-        preds += [{k: v[j] for k, v in out.items()} for j in range(len(chunk))]
+
+    def batches():  # built in order on this thread: the draws do not depend on in_flight
+        for i in range(0, len(samples), batch_size):
+            chunk = samples[i:i + batch_size]
+            ex = [make_category_example(s, rng, n_points) for s in chunk]
+            ex = ex + [dict(ex[0], valid=np.bool_(False)) for _ in range(batch_size - len(ex))]
+            yield len(chunk), collate_examples(ex, object_ids)
+
+    preds, calls = [], []
+    bar = tqdm(total=len(samples), desc="predicting", unit="object", disable=not progress,
+               leave=False)
+    try:
+        with contextlib.closing(in_flight_map(lambda b: predict(b[1]), batches(), in_flight)) as done:
+            for call in done:
+                calls.append(call)
+                preds += [{k: v[j] for k, v in call.value.items()} for j in range(call.item[0])]
+                bar.update(call.item[0])
+    finally:
+        bar.close()
+    seconds = seconds_after_first(calls, in_flight)
     by_image: dict[str, list] = {p: [] for p in frames or ()}
     for s, p in zip(samples, preds, strict=True):
         by_image.setdefault(s.prefix, []).append((s, p))

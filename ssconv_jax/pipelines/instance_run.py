@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ssconv_jax.common.config import ConfigMixin
+from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT
 from ssconv_jax.data.batching import choose_indices, collate, make_example
 from ssconv_jax.data.readers.layout import LAYOUTS, MASK_SOURCES, open_object_dataset, resolve_layout
 from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES
@@ -185,7 +186,7 @@ def _task(config: InstanceRunConfig, val_samples):
             pred = make_predictor(net, {"params": state.params, "batch_stats": state.batch_stats})
             res = evaluate_predictor(pred, val_eval, batch_size=min(16, len(val_eval)),
                                      n_points=config.model.encoder.n_points, progress=False,
-                                     names={})
+                                     names={}, in_flight=DEFAULT_IN_FLIGHT)
             return {"val_accuracy": res.mean_accuracy,
                     "val_rot_deg": float(np.median(res.column("r_err_deg"))),
                     "val_trans_mm": float(1000 * np.median(res.column("t_err_m")))}
@@ -223,7 +224,8 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
                       n_iter: int | None = None, batch_size: int = 16, samples=None, names=None,
                       overwrite: bool = False, lost: str = "exclude", method: str = BOP_METHOD,
                       layout: str | None = None, test_mask: str | None = None,
-                      refine: bool | None = None, views: bool | None = None):
+                      refine: bool | None = None, views: bool | None = None,
+                      in_flight: int = DEFAULT_IN_FLIGHT):
     """Score a trained run on a split (default: the run's dataset and test split).
 
     Writes ``results.json`` (summary + per-sample rows) and the BOP results CSV
@@ -247,7 +249,8 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     ``refine``: refine the network's poses by ICP (the run's ``refine`` setting, or the default
     :class:`~ssconv_jax.pipelines.pose_refine.IcpRefine` if the run has none); False: the
     network's poses as they are; None (default): as the run's config says. ``views`` likewise
-    for the test-time view consensus (:func:`run_views`).
+    for the test-time view consensus (:func:`run_views`). ``in_flight``: batches predicted at
+    once (:func:`~ssconv_jax.metrics.instance_eval.evaluate_predictor`; 1: one after the other).
     """
     check_choice("lost", lost, ("exclude", "fail"))
     if layout is not None:
@@ -287,7 +290,7 @@ def evaluate_instance(run_dir, *, dataset=None, split: str | None = None, object
     pred = make_predictor(net, variables, n_iter=n_iter, refine=icp, views=consensus)
     res = evaluate_predictor(pred, samples, batch_size=batch_size, n_points=config.model.encoder.n_points,
                              progress=progress, names={int(o): names.get(int(o), str(o)) for o in known},
-                             on_empty=lost, **_model_draw(icp))
+                             on_empty=lost, in_flight=in_flight, **_model_draw(icp))
     res.config.update(refine=icp.to_dict() if icp else None,
                       views=consensus.to_dict() if consensus else None, bop_csv=str(out_dir / csv_name),
                       dataset_counts=counts, layout=found,
@@ -471,8 +474,9 @@ def _demo_evaluate(run_dir, test_root, progress: bool) -> Report:
                             overwrite=True)
     if config.refine is not None or config.views is not None:  # each step's share
         net, variables, _ = load_instance_model(run_dir)
+        # the clouds of the evaluation above
         same = {"batch_size": 16, "n_points": config.model.encoder.n_points, "progress": False,
-                **_model_draw(config.refine)}  # the clouds of the evaluation above
+                "in_flight": DEFAULT_IN_FLIGHT, **_model_draw(config.refine)}
         alone = evaluate_predictor(make_predictor(net, variables), test, **same)
         res.config["network_alone"] = alone.mean_accuracy
         res.config["network_alone_samples_per_s"] = alone.throughput.get("samples_per_s")

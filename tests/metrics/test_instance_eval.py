@@ -4,6 +4,7 @@ oracle, rotated and translated predictors against hand-computed ADD / ADD-S."""
 import json
 import os
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -236,3 +237,34 @@ def test_empty_masks(foreign, tmp_path):
     assert len(metrics.read_bop_csv(tmp_path / "r.csv")) == 5
     fail.to_json(tmp_path / "r.json")  # inf / NaN become null
     assert json.loads((tmp_path / "r.json").read_text())["rows"][2]["error"] is None
+
+
+def test_batches_in_flight_give_the_same_rows_in_order(samples):
+    """Two batches at once on threads: the same rows in dataset order as one after the other;
+    a bad output of a later batch is still reported, naming predict_fn."""
+    predict, _ = rotated(12.0)
+    calls = []
+
+    def slow(batch):
+        calls.append(int(batch["im_id"][0]))
+        time.sleep(0.05 if len(calls) % 2 else 0.0)  # uneven: a later batch may finish first
+        return predict(batch)
+
+    one = evaluate_predictor(predict, samples, batch_size=1, progress=False)
+    two = evaluate_predictor(slow, samples, batch_size=1, progress=False, in_flight=2)
+    assert len(calls) == len(samples) == 6
+    assert [(r["im_id"], r["gt_id"]) for r in two.rows] == [(r["im_id"], r["gt_id"]) for r in one.rows]
+    for key in ("error", "r_err_deg", "t_err_m", "correct"):
+        np.testing.assert_array_equal(two.column(key), one.column(key))
+    assert two.throughput["in_flight"] == 2 and one.throughput["in_flight"] == 1
+    assert two.throughput["samples_per_s"] > 0 and two.throughput["n_batches"] == 6
+
+    def nan_in_image_2(batch):
+        R, t = predict(batch)
+        return (R * np.nan, t) if int(batch["im_id"][0]) == 2 else (R, t)
+
+    assert 2 in [r["im_id"] for r in one.rows[2:]]  # not the first batch, which runs alone
+    with pytest.raises(ValueError, match="predict_fn: returned NaN"):
+        evaluate_predictor(nan_in_image_2, samples, batch_size=1, progress=False, in_flight=2)
+    with pytest.raises(ValueError, match="in_flight"):
+        evaluate_predictor(predict, samples, progress=False, in_flight=0)

@@ -7,7 +7,7 @@ import importlib
 from collections.abc import Callable, Iterator
 
 __all__ = ["TASK_CHOICES", "LazyChoices", "add_command", "add_quiet", "add_set", "add_task", "object_ids",
-           "task_names"]
+           "positive_int", "task_names"]
 
 
 def object_ids(text: str) -> list[int]:
@@ -21,6 +21,17 @@ def object_ids(text: str) -> list[int]:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected comma-separated integer ids such as 1,5,9, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """``"2"`` -> 2 (an argparse ``type``): ArgumentTypeError naming the text unless an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
 
 
 def task_names() -> list[str]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import inspect
 
-from ssconv_jax.cli.args import add_command, add_quiet, add_set, add_task, object_ids
+from ssconv_jax.cli.args import add_command, add_quiet, add_set, add_task, object_ids, positive_int
 from ssconv_jax.cli.errors import UsageError
 
 __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_preset", "run_demo_cmd",
@@ -24,7 +24,8 @@ __all__ = ["EVALUATE_OPTIONS", "add_task_parsers", "apply_overrides", "check_pre
 EVALUATE_OPTIONS = {"--n-iter": "n_iter", "--iou": "iou_method", "--names": "names", "--which": "which",
                     "--lost": "lost", "--protocol": "protocol", "--layout": "layout",
                     "--mask": "test_mask", "--detections": "detections",
-                    "--allow-pickle": "allow_pickle", "--refine": "refine", "--views": "views"}
+                    "--allow-pickle": "allow_pickle", "--refine": "refine", "--views": "views",
+                    "--in-flight": "in_flight"}
 #: train flags of the instance task's dataset: flag -> run-config field
 TRAIN_DATASET_OPTIONS = {"--layout": "layout", "--mask": "test_mask"}
 
@@ -237,6 +238,10 @@ def add_task_parsers(sub) -> None:
                    help="instance: the pose is the consensus of the network on turned copies of "
                         "each cloud (pipelines.pose_views), or one pass (none, the paper's "
                         "protocol; default: the run's config, consensus in the cpu demo preset)")
+    p.add_argument("--in-flight", type=positive_int, default=None, metavar="K",
+                   help="instance, category: batches predicted at once on threads (default 2: "
+                        "on a CPU one call leaves the second core mostly idle; 1: one after the "
+                        "other)")
     p.add_argument("--iou", choices=("exact", "aabb", "legacy"), default=None,
                    help="category: 3D IoU of the main table (default exact; the legacy value is "
                         "always printed too)")

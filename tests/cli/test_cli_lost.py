@@ -1,6 +1,6 @@
-"""``ssconv-jax evaluate --lost exclude|fail``, ``--refine icp|none`` and ``--views
-consensus|none``: the flags reach the task's evaluate, are refused for tasks without them, and
-the instance task takes them (no network is built)."""
+"""``ssconv-jax evaluate --lost exclude|fail``, ``--refine icp|none``, ``--views
+consensus|none`` and ``--in-flight K``: the flags reach the task's evaluate, are refused for
+tasks without them, and the instance task takes them (no network is built)."""
 
 import inspect
 import json
@@ -9,6 +9,7 @@ import pytest
 
 import ssconv_jax.pipelines.registry as registry
 from ssconv_jax.cli import main
+from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT
 from ssconv_jax.pipelines.driver import Report
 from ssconv_jax.pipelines.instance_run import evaluate_instance
 
@@ -73,3 +74,24 @@ def test_refine_and_views_flags_reach_evaluate_as_switches(monkeypatch, tmp_path
     assert flag in capsys.readouterr().err
     assert inspect.signature(registry.get_task("instance").evaluate).parameters[key].default is None
     assert key not in inspect.signature(registry.get_task("category").evaluate).parameters
+
+
+def test_in_flight_flag_reaches_evaluate_and_is_checked(monkeypatch, tmp_path, capsys):
+    calls = []
+
+    def evaluate(run_dir, *, dataset=None, split=None, objects=None, out_dir=None, progress=True,
+                 in_flight=2):
+        calls.append(in_flight)
+        return Report("toy table", {})
+
+    run = toy_run(monkeypatch, tmp_path, evaluate)
+    assert main(["evaluate", "--checkpoint", run, "--in-flight", "1"]) == 0
+    assert main(["evaluate", "--checkpoint", run]) == 0
+    assert calls == [1, 2]
+    for bad in ("0", "two", "-1"):
+        assert main(["evaluate", "--checkpoint", run, "--in-flight", bad]) == 2
+        assert "--in-flight" in capsys.readouterr().err
+    for task in ("instance", "category"):
+        params = inspect.signature(registry.get_task(task).evaluate).parameters
+        assert params["in_flight"].default == DEFAULT_IN_FLIGHT == 2
+    assert "in_flight" not in inspect.signature(registry.get_task("tracking").evaluate).parameters

@@ -66,7 +66,8 @@ def main(argv=None) -> None:
     # ICP draws the model points too: every predictor gets the same draws, so the same clouds
     kw = {"batch_size": 16, "n_points": config.model.encoder.n_points, "progress": False,
           "n_model_points": icp.model_points}
-    res = {"benchmark": "eval_in_flight", "run": os.path.abspath(run_dir), "n_samples": len(samples),
+    res = {"benchmark": "eval_in_flight", "demo": os.path.basename(os.path.abspath(args.demo)),
+           "run_config": config.to_dict(), "n_samples": len(samples),
            "batch_size": 16, "in_flight": flights, "predictors": list(preds),
            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                        "jax": jax.__version__, "device": str(jax.devices()[0]),

@@ -16,7 +16,9 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
-__all__ = ["DEFAULT_IN_FLIGHT", "Done", "check_in_flight", "in_flight_map", "seconds_after_first"]
+from ssconv_jax.common.config import check_min_int
+
+__all__ = ["DEFAULT_IN_FLIGHT", "Done", "in_flight_map", "seconds_after_first"]
 
 #: Batches the library's own evaluation and prediction loops run at once (see the docstring).
 DEFAULT_IN_FLIGHT = 2
@@ -30,13 +32,6 @@ class Done(NamedTuple):
     value: Any
     seconds: float
     finished: float
-
-
-def check_in_flight(in_flight) -> int:
-    """``in_flight`` as an int >= 1, else ValueError naming it."""
-    if isinstance(in_flight, bool) or int(in_flight) != in_flight or in_flight < 1:
-        raise ValueError(f"in_flight: must be an integer >= 1, got {in_flight!r}")
-    return int(in_flight)
 
 
 def _timed(fn, item) -> Done:
@@ -57,7 +52,7 @@ def in_flight_map(fn: Callable[[Any], Any], items: Iterable, in_flight: int = 1)
     where its result is due; closing the generator early (or an exception in the caller) waits
     for the calls already running and drops the queued ones.
     """
-    in_flight = check_in_flight(in_flight)
+    check_min_int("in_flight", in_flight, 1)
     it = iter(items)
     for item in it:
         yield _timed(fn, item)
@@ -85,7 +80,8 @@ def seconds_after_first(done, in_flight: int) -> float:
     ``done`` the :class:`Done` records, in order, of one :func:`in_flight_map` with
     ``in_flight``. One at a time: their summed latencies (the caller's work between calls left
     out); overlapping: the span from the end of the first to the end of the last to finish.
-    0.0 with fewer than two calls."""
+    0.0 with fewer than two calls. Only ``seconds`` and ``finished`` are read, so callers may
+    keep the records without their items and values."""
     if len(done) < 2:
         return 0.0
     if in_flight == 1:

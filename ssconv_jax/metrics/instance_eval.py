@@ -33,7 +33,8 @@ from typing import NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
-from ssconv_jax.common.inflight import check_in_flight, in_flight_map, seconds_after_first
+from ssconv_jax.common.config import check_min_int
+from ssconv_jax.common.inflight import in_flight_map, seconds_after_first
 from ssconv_jax.common.jsonio import write_json
 from ssconv_jax.data.batching import BatchIterator
 from ssconv_jax.data.readers.linemod_meta import LINEMOD_NAMES
@@ -321,11 +322,11 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
     if n == 0:
         raise ValueError("samples_or_dataset: empty (no sample to evaluate)")
     batch_size = int(batch_size)
-    in_flight = check_in_flight(in_flight)
+    check_min_int("in_flight", in_flight, 1)
 
     slots: dict[int, dict] = {}  # dataset index -> row
     skipped: list[tuple] = []
-    batch_done: list[tuple] = []  # (Done of the batch's call, valid rows) per predicted batch
+    batch_done: list[tuple] = []  # (Done of the batch's call, timings only; valid rows) per batch
     t_start = time.perf_counter()
     bar = tqdm(total=n, desc="evaluate", unit="sample", disable=not progress)
 
@@ -363,7 +364,7 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
             for call in done:
                 (chunk, where, batch), (R, t, score), dt, _ = call
                 _check_prediction(R, t, score, batch, rot_tol)
-                batch_done.append((call, len(chunk)))
+                batch_done.append((call._replace(item=None, value=None), len(chunk)))
                 predicted += [(i, _label(s), R[j], t[j], 1.0 if score is None else float(score[j]),
                                dt / len(chunk)) for j, (i, s) in enumerate(zip(where, chunk, strict=True))]
                 bar.update(len(chunk))

@@ -366,7 +366,7 @@ def predict_frames(predict, samples, object_ids, n_points: int, batch_size: int 
     try:
         with contextlib.closing(in_flight_map(lambda b: predict(b[1]), batches(), in_flight)) as done:
             for call in done:
-                calls.append(call)
+                calls.append(call._replace(item=None, value=None))  # the timings only
                 preds += [{k: v[j] for k, v in call.value.items()} for j in range(call.item[0])]
                 bar.update(call.item[0])
     finally:

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from ssconv_jax.common.inflight import Done, check_in_flight, in_flight_map, seconds_after_first
+from ssconv_jax.common.inflight import Done, in_flight_map, seconds_after_first
 
 
 class Recorder:
@@ -73,11 +73,9 @@ def test_an_error_is_raised_where_its_result_is_due_and_the_rest_is_dropped():
 
 def test_empty_and_bad_in_flight():
     assert list(in_flight_map(Recorder(), [], 2)) == []
-    for bad in (0, -1, 1.5, "2", True):
-        with pytest.raises((ValueError, TypeError), match="in_flight"):
-            check_in_flight(bad)
-    with pytest.raises(ValueError, match="in_flight"):
-        list(in_flight_map(Recorder(), [1], 0))
+    for bad in (0, -1, 1.5, "2", True, None):
+        with pytest.raises(ValueError, match="in_flight: must be an integer >= 1"):
+            list(in_flight_map(Recorder(), [1], bad))
 
 
 def test_seconds_after_first_by_hand():

@@ -346,37 +346,51 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
     valid_rows = jnp.full((n_pad + 1,), N, jnp.int32).at[jnp.where(flat_mask, pos, n_pad)].set(
         jnp.arange(N, dtype=jnp.int32), mode="promise_in_bounds")[:n_pad]
     n_chunks = (n_valid + R - 1) // R
-    # the neighbour table of every row at once (vectorised: padding rows query nothing)
+    # neighbour tables (vectorised: padding rows query nothing)
     offsets = jnp.asarray(window_offsets(window))
     X, Y, Z = in_shape
-    if uses_dense_lookup(in_shape, n_in) and B * cells <= DENSE_LOOKUP_MAX_CELLS:
+    dense = uses_dense_lookup(in_shape, n_in) and B * cells <= DENSE_LOOKUP_MAX_CELLS
+    if dense:
         grid = jnp.full((B * cells,), N, jnp.int32).at[fkeys].set(
             jnp.arange(N, dtype=jnp.int32), mode="drop")
-        q = flat_coords[:, None] + offsets - pad  # (N, W, 3)
-        ok = _inside(q, in_shape) & flat_mask[:, None]
-        cell = sample[:, None] * cells + (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2]
-        nbf = grid.at[jnp.where(ok, cell, B * cells)].get(mode="fill", fill_value=N)
     else:
         order = jnp.argsort(fkeys).astype(jnp.int32)
-        nbf = _lookup(fkeys[order], order, flat_coords, flat_mask, in_shape, window, 1, pad,
-                      key_base=sample * cells)
-    table = jnp.where(nbf < N, nbf - (sample * n_in)[:, None], n_in)  # per-sample rows
-    counts = jnp.sum(table.reshape(B, n_in, W) < n_in, axis=1, dtype=jnp.int32)  # (B, W)
+
+    def lookup(offs):
+        """(N, len(offs)) folded input rows (N: none) at these offsets; only what is read gets
+        computed (the full table is the Rulebook's ``neighbors``, which the pair-list convs
+        never read)."""
+        if dense:
+            q = flat_coords[:, None] + offsets[jnp.asarray(offs, jnp.int32)] - pad
+            ok = _inside(q, in_shape) & flat_mask[:, None]
+            cell = sample[:, None] * cells + (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2]
+            return grid.at[jnp.where(ok, cell, B * cells)].get(mode="fill", fill_value=N)
+        # the searches come in whole (dx, dy) columns: search all, keep these
+        return _lookup(fkeys[order], order, flat_coords, flat_mask, in_shape, window, 1, pad,
+                       key_base=sample * cells)[:, jnp.asarray(offs, jnp.int32)]
+
+    full = lookup(tuple(range(W)))
+    table = jnp.where(full < N, full - (sample * n_in)[:, None], n_in)  # per-sample rows
+    half = lookup(tuple(range(c)))
+    # d and -d hold the same pairs (in / out swapped), so counts[W-1-o] = counts[o]: half the
+    # table counts them all (the centre, the identity, counts the valid rows)
+    h = jnp.sum(half.reshape(B, n_in, c) < N, axis=1, dtype=jnp.int32)  # (B, c)
+    n_rows = jnp.sum(mask.reshape(B, n_in), axis=1, dtype=jnp.int32)[:, None]
+    counts = jnp.concatenate([h, n_rows, h[:, ::-1]], axis=1)  # (B, W)
 
     def lists(offs):
         """Pair lists (len(offs), P) of these offsets: a loop over the valid rows only."""
-        n_off, cols = len(offs), jnp.asarray(offs, jnp.int32)
+        n_off = len(offs)
         base = (jnp.arange(n_off, dtype=jnp.int32) * (P + 1))[:, None]
-        sel = table[:, cols]  # (N, n_off)
+        sel = half if offs == tuple(range(c)) else lookup(offs)  # (N, n_off)
 
         def body(k, carry):
             buf, filled = carry
             rows = jax.lax.dynamic_slice(valid_rows, (k * R,), (R,))
-            loc = sel.at[rows].get(mode="fill", fill_value=n_in)  # (R, n_off)
-            f = (loc < n_in).T  # (n_off, R)
+            ins = sel.at[rows].get(mode="fill", fill_value=N).T  # (n_off, R) folded rows
+            f = ins < N
             slot = filled[:, None] + prefix_count(f) - 1
             idx = base + jnp.where(f & (slot < P), slot, P)  # P = dropped (a spare slot)
-            ins = loc.T + ((rows // n_in) * n_in)[None, :]  # folded input rows
             pairs = jnp.stack([ins, jnp.broadcast_to(rows, f.shape)], axis=-1)
             buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
             return buf, filled + jnp.sum(f, axis=1, dtype=jnp.int32)

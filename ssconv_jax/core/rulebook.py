@@ -21,13 +21,16 @@ count. Build it once per resolution level and pass it to every layer of that lev
 
 A stacked batch (B, N) of submanifold sites with B * N >= FOLD_MIN_ROWS is built *folded* (the
 default, :func:`build_policy`): the batch index goes into the key (b * cells + key) and the rows
-into one axis of B * N; the neighbour table is looked up for all rows at once, then a loop
-visits only the valid rows (in chunks of ROW_CHUNK, up to their measured number) to compact ONE
-pair list per offset over the folded rows (length B * pair_capacity) instead of one per sample:
-the padding rows of a stacked batch (on object surfaces more than half of B * N) cost no
-compaction, and the conv runs on the lists as built, with no merge
+into one axis of B * N; the neighbours at the offsets before the centre are looked up for all
+rows at once (those of d and -d are the same pairs swapped, so this half gives every list and
+count; the full table is only the ``neighbors`` field, which XLA drops where no conv reads
+it), then a loop visits only the valid rows (in chunks of ROW_CHUNK, up to their measured
+number) to compact ONE pair list per offset over the folded rows (length B * pair_capacity)
+instead of one per sample: the padding rows of a stacked batch (on object surfaces more than
+half of B * N) cost no compaction, and the conv runs on the lists as built, with no merge
 (``Rulebook.folded``). Measured on 32 objects (104k sites in 237k rows): the stacked
-``sparse_conv`` incl. rulebook 1.2-1.6x faster than before, same bits (benchmarks/README.md).
+``sparse_conv`` incl. rulebook 1.2-1.6x faster than the vmapped build, and the half-window
+lookup another ~10 %, same bits (benchmarks/README.md).
 Smaller batches (the pose networks' levels) keep the vectorised build, whose compaction counts
 with :func:`keys.prefix_count` and scatters 1-D (~2x faster than before). The previous build
 (every sample vmapped, the original compaction) is kept as ``build_policy("vmapped")``.

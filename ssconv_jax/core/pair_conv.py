@@ -137,7 +137,9 @@ def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out
         def body(j, acc):
             i_ = jax.lax.dynamic_slice(i_o, (j * q,), (q,))
             o_ = jax.lax.dynamic_slice(o_o, (j * q,), (q,))
-            y = _gather(features, i_) @ k
+            # padding pairs read a clipped row, whose product goes to output row cap_out, which
+            # the scatter drops (cheaper than filling zeros: ~5 % of the conv at 32 channels)
+            y = features.at[i_].get(mode="clip") @ k
             return acc.at[o_].add(y, mode="drop", indices_are_sorted=True)
 
         return jax.lax.fori_loop(0, n, body, acc), None

@@ -12,7 +12,8 @@ Measured side by side (medians over repeats, after a warm-up call that compiles)
     one empty slab between objects);
 (b) ours including the rulebook build (and the rulebook build alone); ``default``: what a user
     writes first, ``sparse_conv(st, K)`` with no tuning (default rulebook and dataflow), on the
-    flat and on the stacked batch;
+    flat and on the stacked batch, and the stacked batch folded (``fold_batch``: convolved as one
+    tensor of its active rows, capacity measured once, then unfolded: ``stacked/folded``);
 (c) ST-Conv: the same kernel as ``lax.conv_general_dilated`` on the dense 64^3 grid, timed at a
     small batch and scaled linearly to the full batch;
 (d) e3nn-jax's experimental ``voxel_convolution.ConvolutionFlax`` (same irreps, lmax 3
@@ -331,6 +332,17 @@ def run_layer(mults, objs, args, rng, res) -> dict:
     runs = {f"{lay}/{key}": (lambda fn=fn, st=st: jax.block_until_ready(fn(st, K)))
             for key, fn in (("default", g), ("default_vmapped_build", g_old))
             for lay, st in (("flat", st_f), ("stacked", st_b))}
+    # the stacked batch folded into one tensor of its active rows (capacity measured once, as
+    # a user would), convolved, and unfolded: what the README advises for large batches
+    cap_fold = ss.fold_batch(st_b)[0].capacity
+    out["capacity_folded"] = cap_fold
+
+    @jax.jit
+    def g_fold(s, k):
+        folded, fold = ss.fold_batch(s, capacity=cap_fold)
+        return fold.unfold(ss.sparse_conv(folded, k, irreps_out=s.irreps)).features
+
+    runs["stacked/folded"] = lambda: jax.block_until_ready(g_fold(st_b, K))
     for key, t in timed(runs, repeats=reps).items():
         out["ours"][key] = t
         log(f"  ours {key:30s} sparse_conv(st, K), incl. rulebook {t['median_s'] * 1e3:8.1f} ms")
@@ -338,6 +350,8 @@ def run_layer(mults, objs, args, rng, res) -> dict:
         lay: float(np.abs(np.asarray(g(st, K)) - ys_old[lay]).max())
         for lay, st in (("flat", st_f), ("stacked", st_b))}
     log(f"  default vs the vmapped build: max |diff| {out['vmapped_build_max_abs_diff']}")
+    out["folded_max_abs_diff"] = float(np.abs(np.asarray(g_fold(st_b, K)) - np.asarray(g(st_b, K))).max())
+    log(f"  stacked folded vs stacked default: max |diff| {out['folded_max_abs_diff']}")
     y = np.asarray(g(st_b, K))
     out["default_equals_reference"] = bool(np.array_equal(
         np.concatenate([y[b, : len(c)] for b, c in enumerate(objs)]), ref))
@@ -451,7 +465,8 @@ def summarise(res) -> list[str]:
     summary = []
     defaults = [f"{'ch':>5s} {'flat default':>12s} {'stacked default':>14s} {'spconv uncached':>14s} "
                 f"{'flat/spc':>10s} {'stacked/spc':>13s} {'stacked/flat':>15s} "
-                f"{'vmapped build: flat':>20s} {'stacked':>8s} {'stacked/flat':>13s}"]
+                f"{'vmapped build: flat':>20s} {'stacked':>8s} {'stacked/flat':>13s} "
+                f"{'stacked folded':>15s} {'folded/flat':>12s}"]
     for L in res["layers"]:
         ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
         bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
@@ -470,17 +485,20 @@ def summarise(res) -> list[str]:
         sp_unc = L.get("spconv", {}).get("uncached", {}).get("median_s", float("nan"))
         o_flat = L["ours"].get("flat/default_vmapped_build", {}).get("median_s", float("nan"))
         o_stk = L["ours"].get("stacked/default_vmapped_build", {}).get("median_s", float("nan"))
+        d_fold = L["ours"].get("stacked/folded", {}).get("median_s", float("nan"))
         defaults.append(f"{L['channels']:5d} {d_flat * 1e3:10.0f}ms {d_stk * 1e3:12.0f}ms "
                         f"{sp_unc * 1e3:12.0f}ms {d_flat / sp_unc:10.2f} {d_stk / sp_unc:13.2f} "
                         f"{d_stk / d_flat:15.2f} {o_flat * 1e3:18.0f}ms {o_stk * 1e3:6.0f}ms "
-                        f"{o_stk / o_flat:13.2f}")
+                        f"{o_stk / o_flat:13.2f} {d_fold * 1e3:13.0f}ms {d_fold / d_flat:12.2f}")
         row = {"channels": L["channels"], "best": bk, "default_flat_s": d_flat,
                "default_stacked_s": d_stk, "spconv_uncached_s": sp_unc,
                "default_flat_over_spconv_uncached": d_flat / sp_unc,
                "default_stacked_over_spconv_uncached": d_stk / sp_unc,
                "default_stacked_over_flat": d_stk / d_flat,
                "vmapped_build_flat_s": o_flat, "vmapped_build_stacked_s": o_stk,
-               "vmapped_build_stacked_over_flat": o_stk / o_flat, "ours_s": t, "gflops": gf,
+               "vmapped_build_stacked_over_flat": o_stk / o_flat,
+               "stacked_folded_s": d_fold, "stacked_folded_over_flat": d_fold / d_flat,
+               "ours_s": t, "gflops": gf,
                "pct_matmul": gf / mm,
                "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
                "spconv_s": sp, "spconv_rulebook_s": sprb, "x_st_conv": st / t, "x_e3nn": e3 / t,

@@ -41,6 +41,8 @@ _EXPORTS = {
     "normalize_fields": "core.norm",
     "avg_pool": "core.pool",
     "SparseTensor": "core.sparse",
+    "BatchFold": "core.fold",
+    "fold_batch": "core.fold",
     "compose_poses": "core.rotations",
     "geodesic_distance": "core.rotations",
     "gram_schmidt": "core.rotations",

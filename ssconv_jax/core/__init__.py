@@ -2,6 +2,7 @@
 
 =================  ==========================================================================
 ``sparse``         SparseTensor: a pytree with static capacity (padding rows inert)
+``fold``           a stacked batch folded into one SparseTensor of its active rows, and back
 ``keys``           voxel coordinates as sortable int32 keys (shared by rulebooks and voxelisation)
 ``rulebook``       submanifold, dilating and pooling rulebooks (pair lists per kernel offset)
 ``basis``          steerable kernel basis: spherical harmonics x Gaussian shells x Clebsch-Gordan

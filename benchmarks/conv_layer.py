@@ -19,7 +19,9 @@ Measured side by side (medians over repeats, after a warm-up call that compiles)
 (d) e3nn-jax's experimental ``voxel_convolution.ConvolutionFlax`` (same irreps, lmax 3
     harmonics, 3^3 lattice), timed at a small batch and scaled;
 (e) spconv 2.x ``SubMConv3d`` on CPU (torch, one thread), same kernel: max error against ours,
-    time with its rulebook cached (indice_key), uncached, and its rulebook op (get_indice_pairs) alone.
+    time with its rulebook cached (indice_key), uncached, and its rulebook op (get_indice_pairs),
+    each timed back to back; its uncached call also runs in (b)'s round robin, so that it is
+    timed under the same conditions as the defaults there (each call after another workload).
 
 Then sweeps (flat batch, default dataflow, 64 channels): time vs number of active sites and
 time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
@@ -197,9 +199,13 @@ def e3nn_voxel_conv(irreps, dense, repeats):
     return bench(f, params, x, repeats=repeats)
 
 
-def spconv_check_and_time(objs, feats, grid, kernel, ours_rows, repeats):
-    """spconv SubMConv3d with our kernel: max |spconv - ours| and cached / uncached times."""
+def spconv_calls(objs, feats, grid, kernel):
+    """spconv SubMConv3d with our kernel: blocking calls without arguments, {"cached" (its
+    rulebook reused through indice_key), "uncached", "rulebook" (its own get_indice_pairs op
+    alone), "output" (features, numpy), "output_flipped" (with the spatially flipped kernel,
+    a sensitivity check)}."""
     import spconv.pytorch as spconv
+    import spconv.pytorch.ops as ops
     import torch
 
     torch.set_num_threads(1)  # spconv 2.3.8 CPU gives wrong values with more threads
@@ -217,38 +223,48 @@ def spconv_check_and_time(objs, feats, grid, kernel, ours_rows, repeats):
         return spconv.SparseConvTensor(f, idx, [grid] * 3, len(objs))
 
     with torch.no_grad():
-        y = conv(fresh())
-        indice_dict = y.indice_dict
-        out = y.features.numpy()
-        err = float(np.abs(out - ours_rows).max())
-        scale = float(np.abs(ours_rows).max())
-        # sensitivity check: the spatially flipped kernel must NOT match
+        indice_dict = conv(fresh()).indice_dict
+
+    @torch.no_grad()
+    def cached():
+        x = fresh()
+        x.indice_dict = indice_dict
+        return conv(x)
+
+    @torch.no_grad()
+    def uncached():
+        return conv(fresh())
+
+    @torch.no_grad()
+    def rulebook():  # what an uncached call builds first: spconv's own rulebook op
+        return ops.get_indice_pairs(idx, len(objs), [grid] * 3, conv.algo, [3] * 3, [1] * 3,
+                                    [1] * 3, [1] * 3, [0] * 3, subm=True)
+
+    @torch.no_grad()
+    def output_flipped():
         w0 = conv.weight.clone()
         conv.weight.copy_(torch.flip(w0, dims=(1, 2, 3)))
-        err_flipped = float(np.abs(conv(fresh()).features.numpy() - ours_rows).max())
-        conv.weight.copy_(w0)
+        try:
+            return conv(fresh()).features.numpy()
+        finally:
+            conv.weight.copy_(w0)
 
-        def cached():
-            x = fresh()
-            x.indice_dict = indice_dict
-            return conv(x)
+    return {"cached": cached, "uncached": uncached, "rulebook": rulebook,
+            "output": lambda: uncached().features.numpy(), "output_flipped": output_flipped}
 
-        def uncached():
-            return conv(fresh())
 
-        def rulebook():  # what an uncached call builds first: spconv's own rulebook op
-            import spconv.pytorch.ops as ops
-
-            return ops.get_indice_pairs(idx, len(objs), [grid] * 3, conv.algo, [3] * 3, [1] * 3,
-                                        [1] * 3, [1] * 3, [0] * 3, subm=True)
-
-        t_cached = torch_bench(cached, repeats)
-        t_uncached = torch_bench(uncached, repeats)
-        t_rulebook = torch_bench(rulebook, repeats)
-    rb = t_rulebook["median_s"]
-    return {"max_abs_err": err, "max_abs_err_flipped_kernel": err_flipped, "max_abs_out": scale,
+def spconv_check_and_time(calls, ours_rows, repeats):
+    """Max |spconv - ours| (and with the flipped kernel, which must NOT match) and spconv's
+    cached / uncached / rulebook times, each timed alone (back to back)."""
+    err = float(np.abs(calls["output"]() - ours_rows).max())
+    err_flipped = float(np.abs(calls["output_flipped"]() - ours_rows).max())
+    t_cached = torch_bench(calls["cached"], repeats)
+    t_uncached = torch_bench(calls["uncached"], repeats)
+    t_rulebook = torch_bench(calls["rulebook"], repeats)
+    return {"max_abs_err": err, "max_abs_err_flipped_kernel": err_flipped,
+            "max_abs_out": float(np.abs(ours_rows).max()),
             "cached": t_cached, "uncached": t_uncached,
-            "rulebook_median_s": rb, "rulebook": t_rulebook, "torch_threads": 1,
+            "rulebook_median_s": t_rulebook["median_s"], "rulebook": t_rulebook, "torch_threads": 1,
             "version": _version("spconv")}
 
 
@@ -343,7 +359,21 @@ def run_layer(mults, objs, args, rng, res) -> dict:
         return fold.unfold(ss.sparse_conv(folded, k, irreps_out=s.irreps)).features
 
     runs["stacked/folded"] = lambda: jax.block_until_ready(g_fold(st_b, K))
+    # spconv uncached joins the same round robin, so that it runs under the same conditions
+    # (each call after another workload, caches cold) as ours; it is also timed alone below
+    spc = None
+    if not args.no_spconv:
+        try:
+            spc = spconv_calls(objs, feats, args.grid, K)
+            runs["spconv/uncached"] = spc["uncached"]
+        except Exception as e:
+            out["spconv"] = {"error": repr(e)}
+            log(f"  spconv skipped: {e!r}")
     for key, t in timed(runs, repeats=reps).items():
+        if key.startswith("spconv/"):
+            out["spconv_uncached_interleaved"] = t
+            log(f"  spconv uncached, in the same round robin     {t['median_s'] * 1e3:8.1f} ms")
+            continue
         out["ours"][key] = t
         log(f"  ours {key:30s} sparse_conv(st, K), incl. rulebook {t['median_s'] * 1e3:8.1f} ms")
     out["vmapped_build_max_abs_diff"] = {
@@ -372,9 +402,9 @@ def run_layer(mults, objs, args, rng, res) -> dict:
         except Exception as e:  # haiku missing etc.
             out["e3nn"] = {"error": repr(e)}
             log(f"  e3nn skipped: {e!r}")
-    if not args.no_spconv:
+    if spc is not None:
         try:
-            out["spconv"] = spconv_check_and_time(objs, feats, args.grid, K, ref, reps)
+            out["spconv"] = spconv_check_and_time(spc, ref, reps)
             s = out["spconv"]
             log(f"  spconv SubMConv3d: max|spconv - ours| = {s['max_abs_err']:.2e} (|out| max "
                 f"{s['max_abs_out']:.1f}; flipped kernel: "
@@ -466,7 +496,8 @@ def summarise(res) -> list[str]:
     defaults = [f"{'ch':>5s} {'flat default':>12s} {'stacked default':>14s} {'spconv uncached':>14s} "
                 f"{'flat/spc':>10s} {'stacked/spc':>13s} {'stacked/flat':>15s} "
                 f"{'vmapped build: flat':>20s} {'stacked':>8s} {'stacked/flat':>13s} "
-                f"{'stacked folded':>15s} {'folded/flat':>12s}"]
+                f"{'stacked folded':>15s} {'folded/flat':>12s} "
+                f"{'alone: ours +rb':>16s} {'spconv':>7s} {'ratio':>6s}"]
     for L in res["layers"]:
         ours = {k: v for k, v in L["ours"].items() if k.split("/")[1] in ss.DATAFLOWS}
         bk, best = min(ours.items(), key=lambda kv: kv[1]["median_s"])
@@ -482,14 +513,17 @@ def summarise(res) -> list[str]:
         gf = L["flops"] / t / 1e9
         d_flat = L["ours"]["flat/default"]["median_s"]
         d_stk = L["ours"]["stacked/default"]["median_s"]
-        sp_unc = L.get("spconv", {}).get("uncached", {}).get("median_s", float("nan"))
+        sp_alone = L.get("spconv", {}).get("uncached", {}).get("median_s", float("nan"))
+        # spconv in the defaults' round robin (same conditions); runs before it had none
+        sp_unc = L.get("spconv_uncached_interleaved", {}).get("median_s", sp_alone)
         o_flat = L["ours"].get("flat/default_vmapped_build", {}).get("median_s", float("nan"))
         o_stk = L["ours"].get("stacked/default_vmapped_build", {}).get("median_s", float("nan"))
         d_fold = L["ours"].get("stacked/folded", {}).get("median_s", float("nan"))
         defaults.append(f"{L['channels']:5d} {d_flat * 1e3:10.0f}ms {d_stk * 1e3:12.0f}ms "
                         f"{sp_unc * 1e3:12.0f}ms {d_flat / sp_unc:10.2f} {d_stk / sp_unc:13.2f} "
                         f"{d_stk / d_flat:15.2f} {o_flat * 1e3:18.0f}ms {o_stk * 1e3:6.0f}ms "
-                        f"{o_stk / o_flat:13.2f} {d_fold * 1e3:13.0f}ms {d_fold / d_flat:12.2f}")
+                        f"{o_stk / o_flat:13.2f} {d_fold * 1e3:13.0f}ms {d_fold / d_flat:12.2f} "
+                        f"{with_rb * 1e3:14.0f}ms {sp_alone * 1e3:5.0f}ms {with_rb / sp_alone:6.2f}")
         row = {"channels": L["channels"], "best": bk, "default_flat_s": d_flat,
                "default_stacked_s": d_stk, "spconv_uncached_s": sp_unc,
                "default_flat_over_spconv_uncached": d_flat / sp_unc,
@@ -498,6 +532,8 @@ def summarise(res) -> list[str]:
                "vmapped_build_flat_s": o_flat, "vmapped_build_stacked_s": o_stk,
                "vmapped_build_stacked_over_flat": o_stk / o_flat,
                "stacked_folded_s": d_fold, "stacked_folded_over_flat": d_fold / d_flat,
+               "spconv_uncached_alone_s": sp_alone,
+               "flat_with_rulebook_alone_over_spconv_alone": with_rb / sp_alone,
                "ours_s": t, "gflops": gf,
                "pct_matmul": gf / mm,
                "with_rulebook_s": with_rb, "rulebook_s": rb, "st_conv_s": st, "e3nn_s": e3,
@@ -515,7 +551,9 @@ def summarise(res) -> list[str]:
                  "rb/spc: our rulebook build (default full-length pair lists) over spconv's; "
                  "tight rb/spc: the same with the tight, compacted lists of 'ours best'")
     lines += ["", "untuned default sparse_conv(st, K), rulebook included, vs spconv uncached "
-              "(its rulebook included):", *defaults]
+              "(its rulebook included), timed in one round robin (one call of each in turn); "
+              "'alone': ours (best dataflow, rulebook included) and spconv uncached, each timed "
+              "back to back:", *defaults]
     return lines
 
 

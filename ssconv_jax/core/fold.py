@@ -3,13 +3,18 @@
 A stacked batch (B, N) pads every sample to the largest (on object surfaces over half of the
 B * N rows), and with static shapes every op pays for those rows. :func:`fold_batch` puts the
 batch into one SparseTensor that holds only its active rows: sample b's sites at
-x + b * (X + gap), the valid rows packed in sample order (so in key order where every sample's
-rows are), with a row capacity of its own: measured from the batch when its mask is concrete
-(the active rows rounded up), given under ``jit``. Ops then run on it as on one sample; the
-``gap`` empty x-slabs between samples keep windows up to 2 * gap + 1 wide from reaching across.
-:meth:`BatchFold.unfold` puts features on the same sites (what submanifold convs, norms and
-gates produce) back into the stacked rows. Measured in ``benchmarks/conv_layer.py``
-(``stacked/folded``: fold, convolve, unfold).
+x + b * S (S = X + gap rounded up to a multiple of ``align``), the valid rows packed in sample
+order (so in key order where every sample's rows are), with a row capacity of its own: measured
+from the batch when its mask is concrete (the active rows rounded up), given under ``jit``.
+:meth:`BatchFold.unfold` puts features on the same sites back into the stacked rows.
+Measured in ``benchmarks/conv_layer.py`` (``stacked/folded``: fold, convolve, unfold).
+
+What runs on a folded tensor as on each sample: submanifold convs with windows up to
+2 * gap + 1 wide (the empty slabs keep them from reaching across), norms over the batch (their
+statistics cover the same rows as on the stacked batch, summed in another order), gates, and poolings whose strides multiply to a divisor of
+``align`` (their blocks then line up with each sample's own). A dilating conv does not: it adds
+sites in the gaps, where each sample's own grid would have ended, and neighbouring samples'
+sites can meet there.
 
 Both moves are row gathers whose index maps invert each other, so their gradients are the other
 gather (no scatter-add, which is slow on XLA:CPU).
@@ -85,23 +90,26 @@ class BatchFold:
                                     overflow=self.stacked.overflow | folded.overflow)
 
 
-def fold_batch(st: SparseTensor, capacity: int | None = None, gap: int = 1):
+def fold_batch(st: SparseTensor, capacity: int | None = None, gap: int = 1, align: int = 8):
     """Fold a stacked batch ``st`` (B, N) into one SparseTensor (see the module docstring).
 
     ``capacity``: rows of the folded tensor; None measures it (the active rows rounded up to
     CAPACITY_MULTIPLE), which needs a concrete mask (give it under ``jit``). Rows past it are
     dropped and flagged (overflow; CapacityOverflowError when concrete). ``gap`` >= 1: empty
     x-slabs between samples, at least (kernel_size - 1) / 2 of the widest window used on it.
-    Returns (folded tensor, :class:`BatchFold`); its grid is (B * (X + gap), Y, Z).
+    ``align`` >= 1: sample b starts at x = b * S, S = X + gap rounded up to a multiple of it
+    (the default 8 lines up three stride-2 poolings). Returns (folded tensor,
+    :class:`BatchFold`); its grid is (B * S, Y, Z).
     """
     if st.coords.ndim != 3:
         raise ValueError(f"st: expected a stacked batch with coords (B, N, 3), got coords of "
                          f"shape {st.coords.shape}")
-    if isinstance(gap, bool) or not isinstance(gap, (int, np.integer)) or gap < 1:
-        raise ValueError(f"gap: must be an integer >= 1, got {gap!r}")
+    for name, value in (("gap", gap), ("align", align)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
     B = st.coords.shape[0]
     X, Y, Z = st.spatial_shape
-    shape = (B * (X + int(gap)), Y, Z)
+    shape = (B * (-(-(X + int(gap)) // int(align)) * int(align)), Y, Z)
     if int(np.prod(shape, dtype=np.int64)) >= EMPTY_KEY:
         raise ValueError(f"st: {B} samples of {st.spatial_shape} fold into a grid {shape} too "
                          "large for int32 keys; fold fewer samples at a time")

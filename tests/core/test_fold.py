@@ -28,17 +28,17 @@ def _batch():
 def test_folded_tensor_holds_every_sample_shifted_along_x():
     sts, _, batch = _batch()
     folded, fold = sj.fold_batch(batch)
-    X = batch.spatial_shape[0]
-    assert folded.spatial_shape == (3 * (X + 1),) + batch.spatial_shape[1:]
+    S = 8  # X + gap = 7, rounded up to a multiple of align = 8
+    assert folded.spatial_shape == (3 * S,) + batch.spatial_shape[1:]
     active = int(np.sum(batch.mask))
     assert folded.capacity == 256 and int(folded.num_active) == active
     c, f, m = (np.asarray(a) for a in (folded.coords, folded.features, folded.mask))
     assert np.all(m[:active]) and not np.any(m[active:])
     assert np.all(c[~m] == np.asarray(folded.spatial_shape)) and np.all(f[~m] == 0)
     start = 0
-    for b, s in enumerate(sts):  # sample b's rows, in its own order, at x + b * (X + 1)
+    for b, s in enumerate(sts):  # sample b's rows, in its own order, at x + b * S
         n = int(s.num_active)
-        want = np.asarray(s.coords)[:n] + np.array([b * (X + 1), 0, 0])
+        want = np.asarray(s.coords)[:n] + np.array([b * S, 0, 0])
         np.testing.assert_array_equal(c[start:start + n], want)
         np.testing.assert_array_equal(f[start:start + n], np.asarray(s.features)[:n])
         start += n
@@ -83,6 +83,22 @@ def test_convolution_through_the_fold_equals_each_sample_and_dense():
         np.testing.assert_allclose(a, b, atol=1e-4)
 
 
+def test_pooling_lines_up_with_each_sample_and_align_sets_the_spacing():
+    sts, _, batch = _batch()
+    assert sj.fold_batch(batch, gap=2, align=1)[0].spatial_shape[0] == 3 * 8
+    assert sj.fold_batch(batch, gap=1, align=1)[0].spatial_shape[0] == 3 * 7
+    folded, _ = sj.fold_batch(batch)  # spacing 8: two stride-2 poolings line up
+    pooled = sj.avg_pool(sj.avg_pool(folded, out_capacity=128), out_capacity=64)
+    dense = np.asarray(pooled.to_dense())  # (3 * 2, 2, 2, C): sample b at x = 2b .. 2b + 1
+    for b, s in enumerate(sts):
+        own = np.asarray(sj.avg_pool(sj.avg_pool(s, out_capacity=64), out_capacity=64).to_dense())
+        np.testing.assert_allclose(dense[2 * b: 2 * b + 2], own, atol=1e-6)
+    odd, _ = sj.fold_batch(batch, align=1)  # spacing 7: sample 1's blocks are shifted
+    shifted = np.asarray(sj.avg_pool(odd, out_capacity=128).to_dense())
+    own = np.asarray(sj.avg_pool(sts[1], out_capacity=64).to_dense())
+    assert not np.allclose(shifted[3:6], own, atol=1e-6)  # the check can fail
+
+
 def test_capacity_overflow_and_bad_arguments():
     _, _, batch = _batch()
     active = int(np.sum(batch.mask))
@@ -96,6 +112,8 @@ def test_capacity_overflow_and_bad_arguments():
         sj.fold_batch(batch, capacity=0)
     with pytest.raises(ValueError, match="gap"):
         sj.fold_batch(batch, gap=0)
+    with pytest.raises(ValueError, match="align"):
+        sj.fold_batch(batch, align=0)
     with pytest.raises(ValueError, match="stacked batch"):
         sj.fold_batch(jax.tree.map(lambda a: a[0], batch))
     folded, fold = sj.fold_batch(batch)

@@ -405,22 +405,17 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
 
     in1, out1 = lists(tuple(range(c)))
     # d and -d hold the same pairs with in / out swapped: with every sample's rows in key order
-    # the swapped lists' folded output rows ascend too (as in the vmapped build). Each branch
-    # writes the whole (W, P) lists at once (one pass; the centre, the identity, has none)
+    # the swapped lists' folded output rows ascend too (as in the vmapped build), else the
+    # offsets after the centre are compacted as well. The cond returns only that half and the
+    # (W, P) lists are written once, after it (a cond returning them whole costs a copy: ~4 %
+    # of this build on 32 objects); the centre, the identity, has no list
     key_ordered = jnp.all(keys[..., 1:] >= keys[..., :-1])
+    in2, out2 = jax.lax.cond(key_ordered, lambda: (out1[::-1], in1[::-1]),
+                             lambda: lists(tuple(range(c + 1, W))))
     empty = jnp.full((1, P), N, jnp.int32)
-
-    def mirrored():
-        return (jnp.concatenate([in1, empty, out1[::-1]]),
-                jnp.concatenate([out1, empty, in1[::-1]]))
-
-    def searched():
-        in2, out2 = lists(tuple(range(c + 1, W)))
-        return jnp.concatenate([in1, empty, in2]), jnp.concatenate([out1, empty, out2])
-
-    in_idx, out_idx = jax.lax.cond(key_ordered, mirrored, searched)
-    in_idx = in_idx.reshape(*batch, W, pcap)  # a view of (W, B * pcap), see Rulebook.folded
-    out_idx = out_idx.reshape(*batch, W, pcap)
+    # (W, B * pcap) lists, reshaped to (..., W, pcap): see Rulebook.folded
+    in_idx = jnp.concatenate([in1, empty, in2]).reshape(*batch, W, pcap)
+    out_idx = jnp.concatenate([out1, empty, out2]).reshape(*batch, W, pcap)
     counts = counts.reshape(*batch, W)
     overflow = jnp.any(counts.at[..., c].set(0) > pcap, axis=-1)
     return Rulebook(table.reshape(*batch, n_in, W), in_idx, out_idx, counts, coords, mask,

@@ -9,12 +9,15 @@ from the batch when its mask is concrete (the active rows rounded up), given und
 :meth:`BatchFold.unfold` puts features on the same sites back into the stacked rows.
 Measured in ``benchmarks/conv_layer.py`` (``stacked/folded``: fold, convolve, unfold).
 
-What runs on a folded tensor as on each sample: submanifold convs with windows up to
-2 * gap + 1 wide (the empty slabs keep them from reaching across), norms over the batch (their
-statistics cover the same rows as on the stacked batch, summed in another order), gates, and poolings whose strides multiply to a divisor of
-``align`` (their blocks then line up with each sample's own). A dilating conv does not: it adds
-sites in the gaps, where each sample's own grid would have ended, and neighbouring samples'
-sites can meet there.
+What runs on a folded tensor as on each sample:
+- submanifold convs with windows up to 2 * gap + 1 wide (the empty slabs keep them from
+  reaching across);
+- norms over the batch (their statistics cover the same rows as on the stacked batch, summed
+  in another order) and gates;
+- poolings whose strides multiply to a divisor of ``align`` (their blocks then line up with
+  each sample's own).
+A dilating conv does not: it adds sites in the gaps, where each sample's own grid would have
+ended, and neighbouring samples' sites can meet there.
 
 Both moves are row gathers whose index maps invert each other, so their gradients are the other
 gather (no scatter-add, which is slow on XLA:CPU).

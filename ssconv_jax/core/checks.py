@@ -25,6 +25,14 @@ def as_irreps(irreps, name: str = "irreps") -> e3nn.Irreps:
         raise ValueError(f"{name}: cannot parse {irreps!r} as e3nn Irreps ({err})") from None
 
 
+def check_capacity(capacity) -> int:
+    """``capacity`` as an int: a row capacity must be a positive (static) int, numpy ints
+    included; ValueError naming it otherwise."""
+    if not isinstance(capacity, (int, np.integer)) or isinstance(capacity, bool) or capacity < 1:
+        raise ValueError(f"capacity: must be a positive int (static), got {capacity!r}")
+    return int(capacity)
+
+
 def concrete_value(x):
     """numpy value of ``x`` if it is concrete, else None (inside jit / vmap tracing)."""
     try:

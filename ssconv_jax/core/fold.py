@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax.core.checks import as_irreps, concrete_value, raise_if_overflow
+from ssconv_jax.common.config import check_min_int
+from ssconv_jax.core.checks import as_irreps, check_capacity, concrete_value, raise_if_overflow
 from ssconv_jax.core.keys import EMPTY_KEY, prefix_count
 from ssconv_jax.core.sparse import SparseTensor
 
@@ -107,12 +108,11 @@ def fold_batch(st: SparseTensor, capacity: int | None = None, gap: int = 1, alig
     if st.coords.ndim != 3:
         raise ValueError(f"st: expected a stacked batch with coords (B, N, 3), got coords of "
                          f"shape {st.coords.shape}")
-    for name, value in (("gap", gap), ("align", align)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+    check_min_int("gap", gap, 1)
+    check_min_int("align", align, 1)
     B = st.coords.shape[0]
     X, Y, Z = st.spatial_shape
-    shape = (B * (-(-(X + int(gap)) // int(align)) * int(align)), Y, Z)
+    shape = (B * (-(-(X + gap) // align) * align), Y, Z)
     if int(np.prod(shape, dtype=np.int64)) >= EMPTY_KEY:
         raise ValueError(f"st: {B} samples of {st.spatial_shape} fold into a grid {shape} too "
                          "large for int32 keys; fold fewer samples at a time")
@@ -122,11 +122,10 @@ def fold_batch(st: SparseTensor, capacity: int | None = None, gap: int = 1, alig
             raise ValueError("capacity: needed under jit (a static number of rows, at least the "
                              "batch's active rows); None measures it from a concrete batch")
         capacity = max(1, -(-int(active) // CAPACITY_MULTIPLE)) * CAPACITY_MULTIPLE
-    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
-        raise ValueError(f"capacity: must be a positive int (static), got {capacity!r}")
-    folded, rows, sources = _fold(st, int(capacity), shape)
+    capacity = check_capacity(capacity)
+    folded, rows, sources = _fold(st, capacity, shape)
     raise_if_overflow(folded.overflow, "fold_batch")
-    return folded, BatchFold(rows, sources, st, int(capacity))
+    return folded, BatchFold(rows, sources, st, capacity)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssconv_jax.core.checks import as_irreps, concrete_value, raise_if_overflow
+from ssconv_jax.core.checks import as_irreps, check_capacity, concrete_value, raise_if_overflow
 
 __all__ = ["SparseTensor"]
 
@@ -89,7 +89,7 @@ class SparseTensor:
         irreps = as_irreps(f"{x.shape[-1]}x0e" if irreps is None else irreps, "irreps")
         if irreps.dim != x.shape[-1]:
             raise ValueError(f"x has {x.shape[-1]} channels but irreps {irreps} has dim {irreps.dim}")
-        capacity = _check_capacity(capacity)
+        capacity = check_capacity(capacity)
         _check_finite(x, "x")
         spatial_shape = tuple(int(s) for s in x.shape[:3])
         active = jnp.any(x != 0, axis=-1)
@@ -146,7 +146,7 @@ class SparseTensor:
         inside = jnp.all((coords >= 0) & (coords < shape), axis=-1)
         _check_concrete_coords(coords, mask, inside, spatial_shape)
         mask = mask & inside
-        capacity = n if capacity is None else _check_capacity(capacity)
+        capacity = n if capacity is None else check_capacity(capacity)
         if capacity < n:
             raise ValueError(f"capacity={capacity} is smaller than the number of rows N={n}")
         pad = capacity - n
@@ -184,12 +184,6 @@ class SparseTensor:
 
 
 _to_dense = jax.jit(SparseTensor._to_dense_one)
-
-
-def _check_capacity(capacity) -> int:
-    if not isinstance(capacity, (int, np.integer)) or isinstance(capacity, bool) or capacity < 1:
-        raise ValueError(f"capacity must be a positive int (static), got {capacity!r}")
-    return int(capacity)
 
 
 def _check_finite(x, name: str) -> None:

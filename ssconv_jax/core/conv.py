@@ -8,7 +8,8 @@ Dataflows (same result; pick with ``dataflow=``):
   size follows the list length and channels, ``pair_conv.chunk_rows``; a stacked batch is
   folded into the rows, and a rulebook built folded (``Rulebook.folded``) already holds one
   list per offset over the folded rows). Submanifold rulebooks do the centre offset as a plain
-  matmul (no gather, no scatter).
+  matmul (no gather, no scatter) and list only the offsets before it, each list read a second
+  time swapped for its mirror offset (``Rulebook``).
 - ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
   single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
@@ -106,6 +107,22 @@ def _table_batched(features, rulebook: Rulebook, kernel):
     return jnp.where(rulebook.out_mask[..., None], out.reshape(B, cap_out, -1), 0)
 
 
+def _segment_sum(rows, in_idx, out_idx, kernel, submanifold: bool, cap_out: int):
+    """The "segment_sum" dataflow: every listed offset gathered at once, one batched GEMM, one
+    ``segment_sum`` (in offset order); submanifold lists (the offsets before the centre) also
+    swapped, for the offsets after it, and the centre as a matmul."""
+    W, L = kernel.shape[0], in_idx.shape[0]
+    if submanifold:  # offset W-1-o holds o's pairs swapped; list them in offset order
+        in_idx, out_idx = (jnp.concatenate([in_idx, out_idx[::-1]]),
+                           jnp.concatenate([out_idx, in_idx[::-1]]))
+        kernel_l = jnp.concatenate([kernel[:L], kernel[L + 1:]])
+    else:
+        kernel_l = kernel
+    y = jnp.einsum("opc,ocd->opd", _gather(rows, in_idx), kernel_l).reshape(-1, kernel.shape[-1])
+    out = jax.ops.segment_sum(y, out_idx.reshape(-1), num_segments=cap_out + 1)[:cap_out]
+    return out + rows @ kernel[W // 2] if submanifold else out
+
+
 def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW,
                    chunk: int | str | None = None):
     """Output features (cap_out, C_out) of features (cap_in, C_in) through ``rulebook``.
@@ -133,17 +150,15 @@ def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
         out = _table_batched(features.reshape(-1, n_in, features.shape[-1]), flat, kernel)
         return out.reshape(*batch, n_in, -1)
     features, kernel = _check(features, rulebook, kernel)
-    W, B, P = rulebook.num_offsets, int(math.prod(batch)), rulebook.pair_capacity
+    L, B, P = rulebook.num_lists, int(math.prod(batch)), rulebook.pair_capacity
     rows = features.reshape(B * n_in, -1)
-    ins, outs = rulebook.in_idx.reshape(W, B * P), rulebook.out_idx.reshape(W, B * P)
-    counts = jnp.sum(rulebook.counts.reshape(B, W), axis=0)
+    ins, outs = rulebook.in_idx.reshape(L, B * P), rulebook.out_idx.reshape(L, B * P)
+    counts = jnp.sum(rulebook.counts.reshape(B, -1), axis=0)
     if dataflow == "gather_scatter":
         out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
                         chunk=chunk)
     elif dataflow == "segment_sum":
-        y = jnp.einsum("opc,ocd->opd", _gather(rows, ins), kernel).reshape(-1, kernel.shape[-1])
-        out = jax.ops.segment_sum(y, outs.reshape(-1), num_segments=B * n_in + 1)[:B * n_in]
-        out = out + rows @ kernel[W // 2]
+        out = _segment_sum(rows, ins, outs, kernel, True, B * n_in)
     else:
         raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
     return jnp.where(rulebook.out_mask[..., None], out.reshape(*batch, n_in, -1), 0)
@@ -169,22 +184,15 @@ def _apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
             return jnp.where(rulebook.out_mask[..., None], out, 0)
         return jax.vmap(lambda f, rb: _apply_rulebook(f, rb, kernel, dataflow, chunk))(
             features, rulebook)
-    W = rulebook.num_offsets
-    c_out = kernel.shape[-1]
     features, kernel = _check(features, rulebook, kernel)
     dtype = features.dtype
     cap_out = rulebook.out_capacity
-    centre = W // 2 if rulebook.submanifold else None
     if dataflow == "gather_scatter":
         out = pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
                         submanifold=rulebook.submanifold, cap_out=cap_out, chunk=chunk)
     elif dataflow == "segment_sum":
-        g = _gather(features, rulebook.in_idx)  # (W, P, C_in)
-        y = jnp.einsum("opc,ocd->opd", g, kernel).reshape(-1, c_out)
-        seg = rulebook.out_idx.reshape(-1)
-        out = jax.ops.segment_sum(y, seg, num_segments=cap_out + 1)[:cap_out]
-        if centre is not None:  # submanifold: the centre has no pair list (the identity)
-            out = out + features @ kernel[centre]
+        out = _segment_sum(features, rulebook.in_idx, rulebook.out_idx, kernel,
+                           rulebook.submanifold, cap_out)
     elif dataflow == "table":
         rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
         out = _table(rows, rulebook.neighbors, kernel)

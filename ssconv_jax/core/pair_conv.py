@@ -11,7 +11,10 @@ list with wide channels would be mostly padding; a long list's chunks amortise t
 overhead); :func:`chunking` selects the previous fixed ``CHUNK_ROWS``. Per output row the sum
 order is the same as a full-length pass (centre first, then offsets in raster order, one GEMM
 row each), so outputs are bit-identical to it whenever a list fits one chunk, and equal to
-rounding otherwise (GEMMs of another shape may round differently).
+rounding otherwise (GEMMs of another shape may round differently). A submanifold rulebook lists
+only the offsets before the centre; each list is read a second time swapped (inputs and outputs
+exchanged) for its mirror offset, whose output rows need not ascend, so those scatters go
+without the sorted hint (on XLA:CPU the hint made no measurable difference).
 
 A data-dependent trip count is a ``while_loop``, which reverse-mode autodiff cannot go through,
 so the op has a custom VJP whose backward pass runs the same chunked loops (feature gradient:
@@ -122,58 +125,85 @@ def _gather(x, idx):
     return x.at[idx].get(mode="fill", fill_value=0)
 
 
-def _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
-    n_in = features.shape[0]
-    ii, q, n_chunks = _chunks(in_idx, counts, n_in, chunk)
-    oi, _, _ = _chunks(out_idx, counts, cap_out, chunk)
-    if centre is not None:
-        out = features @ kernel[centre]
+def _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in, cap_out, chunk):
+    """What the scan over the offsets reads: the lists padded to whole chunks (L, P'), the
+    chunk size, the offsets in scan order (raster order, the centre left out if submanifold),
+    their kernel slices and chunk counts, and ``pick(t, j)``, the (inputs, outputs) of chunk j
+    of scan step t.
+
+    Submanifold lists (the L = W // 2 offsets before the centre) are read twice: as listed
+    for offsets 0 .. L-1 (output rows ascending), then swapped for offsets L+1 .. W-1 (offset
+    W-1-l reads list l): one scan over 2L steps, selecting per chunk, so the swapped lists are
+    never copied and the compiled loop is no larger than for full lists."""
+    W = kernel.shape[0]
+    L = in_idx.shape[0]
+    ii, q, n_chunks = _chunks(in_idx, counts[:L], n_in, chunk)
+    oi, _, _ = _chunks(out_idx, counts[:L], cap_out, chunk)
+
+    def rows(idx, l, j):
+        return jax.lax.dynamic_slice(idx, (l, j * q), (1, q))[0]
+
+    if not submanifold:
+        return q, tuple(range(W)), kernel, n_chunks, lambda t, j: (rows(ii, t, j), rows(oi, t, j))
+    offsets = tuple(range(L)) + tuple(range(L + 1, W))
+
+    def pick(t, j):
+        first = t < L
+        l = jnp.where(first, t, 2 * L - 1 - t)
+        a, b = rows(ii, l, j), rows(oi, l, j)
+        # the swapped lists' padding (inputs cap_out == n_in, outputs n_in) still clips / drops
+        return jnp.where(first, a, b), jnp.where(first, b, a)
+
+    ks = jnp.concatenate([kernel[:L], kernel[L + 1:]])
+    return q, offsets, ks, jnp.concatenate([n_chunks, n_chunks[::-1]]), pick
+
+
+def _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
+    q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold,
+                                             features.shape[0], cap_out, chunk)
+    if submanifold:
+        out = features @ kernel[kernel.shape[0] // 2]
     else:
         out = jnp.zeros((cap_out, kernel.shape[-1]), features.dtype)
 
     def step(acc, xs):
-        i_o, o_o, n, k = xs
+        t, n, k = xs
 
         def body(j, acc):
-            i_ = jax.lax.dynamic_slice(i_o, (j * q,), (q,))
-            o_ = jax.lax.dynamic_slice(o_o, (j * q,), (q,))
+            i_, o_ = pick(t, j)
             # padding pairs read a clipped row, whose product goes to output row cap_out, which
             # the scatter drops (cheaper than filling zeros: ~5 % of the conv at 32 channels)
             y = features.at[i_].get(mode="clip") @ k
-            return acc.at[o_].add(y, mode="drop", indices_are_sorted=True)
+            # the swapped lists' output rows need not ascend (on XLA:CPU the hint made no
+            # measurable difference)
+            return acc.at[o_].add(y, mode="drop", indices_are_sorted=not submanifold)
 
         return jax.lax.fori_loop(0, n, body, acc), None
 
-    if offsets:  # a scan keeps compile time flat in W; over all W offsets with no trips for the
-        # centre, so the (W, P) lists are read in place rather than copied by a selection
-        out, _ = jax.lax.scan(step, out, (ii, oi, _trips(n_chunks, offsets), kernel))
+    # a scan keeps compile time flat in W and reads the (L, P) lists in place
+    steps = jnp.arange(len(offsets), dtype=jnp.int32)
+    out, _ = jax.lax.scan(step, out, (steps, trips, ks))
     return out
 
 
-def _trips(n_chunks, offsets):
-    """Chunks per offset, zero for the offsets not in ``offsets`` (the submanifold centre)."""
-    listed = jnp.zeros(n_chunks.shape, bool).at[jnp.asarray(offsets, jnp.int32)].set(True)
-    return jnp.where(listed, n_chunks, 0)
-
-
-def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g, chunk):
+def _backward(features, kernel, in_idx, out_idx, counts, submanifold, g, chunk):
     n_in, cap_out = features.shape[0], g.shape[0]
-    ii, q, n_chunks = _chunks(in_idx, counts, n_in, chunk)
-    oi, _, _ = _chunks(out_idx, counts, cap_out, chunk)
+    q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in,
+                                             cap_out, chunk)
     d_kernel = jnp.zeros_like(kernel)
-    if centre is not None:
+    if submanifold:
+        centre = kernel.shape[0] // 2
         d_feat = g @ kernel[centre].T
         d_kernel = d_kernel.at[centre].set(features.T @ g)
     else:
         d_feat = jnp.zeros_like(features)
 
     def step(d_feat, xs):
-        i_o, o_o, n, k = xs
+        t, n, k = xs
 
         def body(j, carry):
             d_f, d_k = carry
-            i_ = jax.lax.dynamic_slice(i_o, (j * q,), (q,))
-            o_ = jax.lax.dynamic_slice(o_o, (j * q,), (q,))
+            i_, o_ = pick(t, j)
             g_ = _gather(g, o_)  # padding rows read zeros
             d_f = d_f.at[i_].add(g_ @ k.T, mode="drop")  # input rows are not sorted
             return d_f, d_k + _gather(features, i_).T @ g_
@@ -181,27 +211,24 @@ def _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g, chu
         d_feat, d_k = jax.lax.fori_loop(0, n, body, (d_feat, jnp.zeros_like(k)))
         return d_feat, d_k
 
-    if offsets:
-        sel = jnp.asarray(offsets, jnp.int32)
-        d_feat, d_ks = jax.lax.scan(step, d_feat, (ii, oi, _trips(n_chunks, offsets), kernel))
-        d_kernel = d_kernel.at[sel].set(d_ks[sel])
-    return d_feat, d_kernel
+    steps = jnp.arange(len(offsets), dtype=jnp.int32)
+    d_feat, d_ks = jax.lax.scan(step, d_feat, (steps, trips, ks))
+    return d_feat, d_kernel.at[jnp.asarray(offsets)].set(d_ks)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
-def _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
-    return _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _pair_conv(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
+    return _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk)
 
 
-def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk):
-    out = _forward(features, kernel, in_idx, out_idx, counts, offsets, centre, cap_out, chunk)
+def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
+    out = _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk)
     return out, (features, kernel, in_idx, out_idx, counts)
 
 
-def _pair_conv_bwd(offsets, centre, cap_out, chunk, res, g):
+def _pair_conv_bwd(submanifold, cap_out, chunk, res, g):
     features, kernel, in_idx, out_idx, counts = res
-    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, offsets, centre, g,
-                                 chunk)
+    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, submanifold, g, chunk)
     return d_feat, d_kernel, None, None, None  # integer pair lists: no cotangent
 
 
@@ -214,16 +241,21 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
     scattered to row p.
 
     features (n_in, C_in); kernel (W, C_in, C_out) in the features' dtype; in_idx / out_idx
-    (W, P) int32 compacted pair lists (valid pairs first, output rows ascending, padding
-    n_in / cap_out); counts (W,) int32 valid pairs per offset (may exceed P on overflow: only P
-    are used). ``submanifold``: the centre offset is the identity, done as one matmul over all
-    rows (its list is empty). Rows that are not output sites are not masked here.
+    (L, P) int32 compacted pair lists of a rulebook (``rulebook.Rulebook``: valid pairs first,
+    output rows ascending, padding n_in / cap_out); counts (W,) int32 valid pairs per offset
+    (may exceed P on overflow: only P are used; the first L are read). ``submanifold``
+    (n_in == cap_out): the centre offset is the identity, done as one matmul over all rows, and
+    the lists are those of the L = W // 2 offsets before it, each also read swapped for its
+    mirror offset W-1-o; otherwise L = W. Rows that are not output sites are not masked here.
     ``chunk``: pairs per loop iteration, or a policy of :data:`CHUNKINGS` (None: the one of
     :func:`chunking`, "auto" by default); any choice gives the same result to float rounding.
     """
     W = kernel.shape[0]
-    centre = W // 2 if submanifold else None
-    offsets = tuple(o for o in range(W) if o != centre)
+    L = W // 2 if submanifold else W
+    if in_idx.shape[0] != L:
+        which = "submanifold: those before the centre" if submanifold else "all of them"
+        raise ValueError(f"in_idx lists {in_idx.shape[0]} offsets; a {W}-offset kernel needs "
+                         f"{L} ({which})")
     chunk = current_chunking() if chunk is None else chunk
     if chunk == "fixed":
         chunk = CHUNK_ROWS
@@ -231,13 +263,16 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
         chunk = chunk_rows(in_idx.shape[-1], kernel.shape[-2], kernel.shape[-1])
     elif isinstance(chunk, str):
         raise ValueError(f"chunk: unknown policy {chunk!r}; choose one of {CHUNKINGS} or an int")
-    return _pair_conv(features, kernel, in_idx, out_idx, counts, offsets, centre, int(cap_out), chunk)
+    return _pair_conv(features, kernel, in_idx, out_idx, counts, bool(submanifold), int(cap_out),
+                      chunk)
 
 
 def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold: bool,
                       cap_out: int, chunk: int | str | None = None):
-    """:func:`pair_conv` on a stacked batch: features (B, n_in, C_in), lists (B, W, P), counts
-    (B, W); returns (B, cap_out, C_out), each sample bit-identical to its own :func:`pair_conv`.
+    """:func:`pair_conv` on a stacked batch: features (B, n_in, C_in), lists (B, L, P), counts
+    (B, W); returns (B, cap_out, C_out), each sample equal to its own :func:`pair_conv`
+    to rounding (the GEMMs over the folded rows have another shape; on XLA:CPU they may round
+    differently).
 
     The batch is folded into the rows and each offset's per-sample valid prefixes are merged
     into one list (sample b's pairs at positions sum_{b' < b} counts[b', o] + j, still
@@ -251,11 +286,12 @@ def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold:
 
 
 def merge_batch(in_idx, out_idx, counts, n_in: int, cap_out: int):
-    """Per-sample pair lists (B, W, P) -> one list per offset over the folded rows (W, B * P):
-    sample b's valid pairs at positions sum_{b' < b} counts[b', o] + j, rows shifted by b * n_in
-    (inputs) and b * cap_out (outputs); returns (in, out, valid pairs per offset (W,))."""
-    B, W, P = in_idx.shape
-    cnt = jnp.minimum(counts, P).T  # (W, B)
+    """Per-sample pair lists (B, L, P) -> one list per listed offset over the folded rows
+    (L, B * P): sample b's valid pairs at positions sum_{b' < b} counts[b, o] + j, rows shifted
+    by b * n_in (inputs) and b * cap_out (outputs); counts (B, W >= L) per offset (the first L
+    are the lists'); returns (in, out, valid pairs per list (L,))."""
+    B, W, P = in_idx.shape  # W: the number of lists here
+    cnt = jnp.minimum(counts[:, :W], P).T  # (W, B)
     start = jnp.cumsum(cnt, axis=1) - cnt  # exclusive prefix over the batch
     total = B * P
     t = jnp.arange(total, dtype=jnp.int32)

@@ -18,19 +18,21 @@ The result holds a dense neighbour table (cap_out, w^3) and, per offset, the pai
 a static ``pair_capacity`` (valid pairs first; padding rows point past the end and are dropped),
 with the number of valid pairs per offset, which the "gather_scatter" dataflow uses as its trip
 count. Build it once per resolution level and pass it to every layer of that level.
+Submanifold rulebooks list only the offsets before the centre: the centre is the identity,
+and the offsets d and -d hold the same pairs with in / out swapped, so the conv reads each of
+these lists twice (:class:`Rulebook`). Building, storing and copying half the lists, with no
+search or copy for the other half, made the stacked ``sparse_conv`` incl. rulebook on 32
+objects ~20 % faster, same bits (benchmarks/README.md).
 
 A stacked batch (B, N) of submanifold sites with B * N >= FOLD_MIN_ROWS is built *folded* (the
 default, :func:`build_policy`): the batch index goes into the key (b * cells + key) and the rows
 into one axis of B * N; the neighbours at the offsets before the centre are looked up for all
-rows at once (those of d and -d are the same pairs swapped, so this half gives every list and
-count; the full table is only the ``neighbors`` field, which XLA drops where no conv reads
-it), then a loop visits only the valid rows (in chunks of ROW_CHUNK, up to their measured
-number) to compact ONE pair list per offset over the folded rows (length B * pair_capacity)
-instead of one per sample: the padding rows of a stacked batch (on object surfaces more than
-half of B * N) cost no compaction, and the conv runs on the lists as built, with no merge
-(``Rulebook.folded``). Measured on 32 objects (104k sites in 237k rows): the stacked
-``sparse_conv`` incl. rulebook 1.2-1.6x faster than the vmapped build, and the half-window
-lookup another ~10 %, same bits (benchmarks/README.md).
+rows at once (the full table is only the ``neighbors`` field, which XLA drops where no conv
+reads it), then a loop visits only the valid rows (in chunks of ROW_CHUNK, up to their
+measured number) to compact ONE pair list per offset over the folded rows (length
+B * pair_capacity) instead of one per sample: the padding rows of a stacked batch (on object
+surfaces more than half of B * N) cost no compaction, and the conv runs on the lists as built,
+with no merge (``Rulebook.folded``).
 Smaller batches (the pose networks' levels) keep the vectorised build, whose compaction counts
 with :func:`keys.prefix_count` and scatters 1-D (~2x faster than before). The previous build
 (every sample vmapped, the original compaction) is kept as ``build_policy("vmapped")``.
@@ -100,24 +102,28 @@ class Rulebook:
     Arrays (one sample; vmap adds a leading batch axis)::
 
         neighbors  (cap_out, W) int32  input row feeding output row p via offset o; in_capacity = none
-        in_idx     (W, P) int32        per offset, input rows (in_capacity on padding)
-        out_idx    (W, P) int32        per offset, output rows, valid ones ascending (cap_out on padding)
-        counts     (W,) int32          valid pairs per offset
+        in_idx     (L, P) int32        per listed offset, input rows (in_capacity on padding)
+        out_idx    (L, P) int32        per listed offset, output rows, valid ones ascending
+                                       (cap_out on padding)
+        counts     (W,) int32          valid pairs per offset (all W offsets)
         out_coords (cap_out, 3) int32, out_mask (cap_out,) bool: the output sites
         overflow   () bool             output sites or pairs exceeded their capacity
 
-    Pair lists are compacted: the ``counts[o]`` valid pairs first, valid output rows ascending
-    (the "gather_scatter" dataflow visits only the chunks that hold them).
+    ``W`` is window^3. Pair lists are compacted: the ``counts[o]`` valid pairs first, valid
+    output rows ascending (the "gather_scatter" dataflow visits only the chunks that hold them).
+    ``submanifold`` means the output rows are the input rows. Then the centre offset is the
+    identity (convolutions do it as a plain matmul; ``counts`` still counts its pairs) and
+    offset W-1-o (displacement -d) holds exactly the pairs of offset o (displacement d) with in
+    and out swapped, so only the L = W // 2 offsets before the centre are listed: row o of
+    ``in_idx`` / ``out_idx`` is offset o, and offset W-1-o is (``out_idx[o]``, ``in_idx[o]``),
+    whose output rows ascend only where the rows are in key order. :meth:`offset_lists` gives
+    the lists of all W offsets. Other rulebooks list all L = W offsets. ``pair_capacity``
+    only needs to hold the largest listed offset (the centre has no list).
     ``folded`` = B > 0 (stacked submanifold batches of B samples, the default build; 0: lists
-    per sample): ``in_idx`` / ``out_idx`` hold,
-    viewed as (W, B * P) (a reshape), one list per offset over the folded rows (sample b's row i
-    is b * N + i; padding B * N) with the whole batch's valid pairs first; only its reshape to
-    (B, W, P) has the batch axis, so its slices are not per-sample lists. Every other field is
-    per sample as usual.
-    ``W`` is window^3; ``submanifold`` means the output rows are the input rows, so the centre
-    offset is the identity: convolutions do it as a plain matmul, and its pair list is left
-    empty (``counts`` still counts its pairs), so ``pair_capacity`` only needs to hold the
-    largest non-centre offset.
+    per sample): ``in_idx`` / ``out_idx`` hold, viewed as (L, B * P) (a reshape), one list per
+    offset over the folded rows (sample b's row i is b * N + i; padding B * N) with the whole
+    batch's valid pairs first; only its reshape to (B, L, P) has the batch axis, so its slices
+    are not per-sample lists. Every other field is per sample as usual.
     """
 
     neighbors: jax.Array
@@ -152,6 +158,29 @@ class Rulebook:
     def num_pairs(self) -> jax.Array:
         """Total valid pairs, shape () (or (B,))."""
         return jnp.sum(self.counts, axis=-1)
+
+    @property
+    def num_lists(self) -> int:
+        """Offsets with a pair list: W // 2 (submanifold: those before the centre) or W."""
+        return self.in_idx.shape[-2]
+
+    def offset_lists(self) -> tuple[jax.Array, jax.Array]:
+        """(in, out) pair lists of all W offsets, (..., W, P) each (as ``in_idx`` / ``out_idx``,
+        folded the same way): a submanifold rulebook's listed offsets, the centre's empty list
+        (its pairs are the identity) and the swapped lists of the offsets after it. For
+        reference and inspection; the convolutions read the listed offsets only."""
+        if not self.submanifold:
+            return self.in_idx, self.out_idx
+        L, P = self.num_lists, self.pair_capacity
+        batch = self.in_idx.shape[:-2]
+        flat = self.in_idx.shape[:-2] if not self.folded else ()
+        n_in = self.in_capacity * (self.folded or 1)  # padding of the (folded) rows
+        ins = self.in_idx.reshape(*flat, L, -1)
+        outs = self.out_idx.reshape(*flat, L, -1)
+        empty = jnp.full(ins.shape[:-2] + (1, ins.shape[-1]), n_in, jnp.int32)
+        full_in = jnp.concatenate([ins, empty, outs[..., ::-1, :]], axis=-2)
+        full_out = jnp.concatenate([outs, empty, ins[..., ::-1, :]], axis=-2)
+        return (full_in.reshape(*batch, 2 * L + 1, P), full_out.reshape(*batch, 2 * L + 1, P))
 
     def output_tensor(self, features, irreps) -> SparseTensor:
         """A SparseTensor on this rulebook's output sites with the given features."""
@@ -245,30 +274,17 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
     pcap = min(n_in, out_cap) if pair_capacity is None else int(pair_capacity)
     sites = functools.partial(_sites, in_shape=in_shape, window=window, stride=stride, pad=pad,
                               submanifold=submanifold, out_cap=out_cap)
-    neighbors, in_keys, out_coords, out_mask, site_overflow = per_sample(sites)(coords, mask)
+    neighbors, out_coords, out_mask, site_overflow = per_sample(sites)(coords, mask)
     out_shape = in_shape if submanifold else tuple(_out_size(s, window, stride, pad) for s in in_shape)
     n_w = window**3
     counts = jnp.sum(neighbors < n_in, axis=-2, dtype=jnp.int32)  # (..., W)
     compact = functools.partial(_compact_fast if fast else _compact, n_in=n_in, out_cap=out_cap,
                                 pcap=pcap)
-    if submanifold:  # the centre offset is the identity: dataflows do it as a matmul, so it
-        c = n_w // 2  # gets no pair list (and cannot overflow)
-        first = per_sample(functools.partial(compact, offsets=tuple(range(c))))(neighbors)
-
-        def mirrored(_):
-            # d and -d hold the same pairs with in / out swapped (offset W-1-o mirrors o); with
-            # rows in key order the swapped list's output rows ascend as well
-            return first[1][..., ::-1, :], first[0][..., ::-1, :]
-
-        def searched(_):
-            return per_sample(functools.partial(compact, offsets=tuple(range(c + 1, n_w))))(neighbors)
-
-        key_ordered = jnp.all(in_keys[..., 1:] >= in_keys[..., :-1])  # padding (EMPTY_KEY) last
-        second = jax.lax.cond(key_ordered, mirrored, searched, None)
-        empty = jnp.full(first[0].shape[:-2] + (1, pcap), n_in, jnp.int32)  # n_in == out_cap
-        in_idx = jnp.concatenate([first[0], empty, second[0]], axis=-2)
-        out_idx = jnp.concatenate([first[1], empty, second[1]], axis=-2)
-        listed = counts.at[..., c].set(0)
+    if submanifold:  # only the offsets before the centre get lists (see Rulebook): the centre
+        # is the identity (a matmul) and offset W-1-o holds o's pairs swapped
+        in_idx, out_idx = per_sample(functools.partial(
+            compact, offsets=tuple(range(n_w // 2))))(neighbors)
+        listed = counts[..., : n_w // 2]
     else:
         in_idx, out_idx = per_sample(functools.partial(compact, offsets=tuple(range(n_w))))(neighbors)
         listed = counts
@@ -280,8 +296,8 @@ def _build(coords, mask, in_shape, window, stride, pad, submanifold, out_capacit
 
 
 def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap):
-    """One sample: (neighbour table (cap_out, W), input keys, output coords, output mask,
-    output-site overflow)."""
+    """One sample: (neighbour table (cap_out, W), output coords, output mask, output-site
+    overflow)."""
     n_in = coords.shape[0]
     coords = coords.astype(jnp.int32)
     offsets = jnp.asarray(window_offsets(window))  # (W, 3)
@@ -309,7 +325,7 @@ def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap)
         order = jnp.argsort(in_keys).astype(jnp.int32)
         sorted_keys = in_keys[order]
         neighbors = _lookup(sorted_keys, order, out_coords, out_mask, in_shape, window, stride, pad)
-    return neighbors, in_keys, out_coords, out_mask, site_overflow
+    return neighbors, out_coords, out_mask, site_overflow
 
 
 def _compact_fast(neighbors, *, offsets, n_in, out_cap, pcap):
@@ -380,44 +396,31 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
     h = jnp.sum(half.reshape(B, n_in, c) < N, axis=1, dtype=jnp.int32)  # (B, c)
     n_rows = jnp.sum(mask.reshape(B, n_in), axis=1, dtype=jnp.int32)[:, None]
     counts = jnp.concatenate([h, n_rows, h[:, ::-1]], axis=1)  # (B, W)
+    # the pair lists of the offsets before the centre (the rest are these swapped: Rulebook):
+    # a loop over the valid rows only, compacting into one (c * (P + 1), 2) buffer of (in, out)
+    # rows (P: a spare slot per offset for the dropped entries; one 2-wide scatter per chunk
+    # is cheaper on XLA:CPU than two 1-D ones)
+    base = (jnp.arange(c, dtype=jnp.int32) * (P + 1))[:, None]
 
-    def lists(offs):
-        """Pair lists (len(offs), P) of these offsets: a loop over the valid rows only."""
-        n_off = len(offs)
-        base = (jnp.arange(n_off, dtype=jnp.int32) * (P + 1))[:, None]
-        sel = half if offs == tuple(range(c)) else lookup(offs)  # (N, n_off)
+    def body(k, carry):
+        buf, filled = carry
+        rows = jax.lax.dynamic_slice(valid_rows, (k * R,), (R,))
+        ins = half.at[rows].get(mode="fill", fill_value=N).T  # (c, R) folded rows
+        f = ins < N
+        slot = filled[:, None] + prefix_count(f) - 1
+        idx = base + jnp.where(f & (slot < P), slot, P)
+        pairs = jnp.stack([ins, jnp.broadcast_to(rows, f.shape)], axis=-1)
+        buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
+        return buf, filled + jnp.sum(f, axis=1, dtype=jnp.int32)
 
-        def body(k, carry):
-            buf, filled = carry
-            rows = jax.lax.dynamic_slice(valid_rows, (k * R,), (R,))
-            ins = sel.at[rows].get(mode="fill", fill_value=N).T  # (n_off, R) folded rows
-            f = ins < N
-            slot = filled[:, None] + prefix_count(f) - 1
-            idx = base + jnp.where(f & (slot < P), slot, P)  # P = dropped (a spare slot)
-            pairs = jnp.stack([ins, jnp.broadcast_to(rows, f.shape)], axis=-1)
-            buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
-            return buf, filled + jnp.sum(f, axis=1, dtype=jnp.int32)
-
-        init = (jnp.full((n_off * (P + 1), 2), N, jnp.int32), jnp.zeros((n_off,), jnp.int32))
-        buf, _ = jax.lax.fori_loop(0, n_chunks, body, init)
-        buf = buf.reshape(n_off, P + 1, 2)[:, :P]
-        return buf[..., 0], buf[..., 1]
-
-    in1, out1 = lists(tuple(range(c)))
-    # d and -d hold the same pairs with in / out swapped: with every sample's rows in key order
-    # the swapped lists' folded output rows ascend too (as in the vmapped build), else the
-    # offsets after the centre are compacted as well. The cond returns only that half and the
-    # (W, P) lists are written once, after it (a cond returning them whole costs a copy: ~4 %
-    # of this build on 32 objects); the centre, the identity, has no list
-    key_ordered = jnp.all(keys[..., 1:] >= keys[..., :-1])
-    in2, out2 = jax.lax.cond(key_ordered, lambda: (out1[::-1], in1[::-1]),
-                             lambda: lists(tuple(range(c + 1, W))))
-    empty = jnp.full((1, P), N, jnp.int32)
-    # (W, B * pcap) lists, reshaped to (..., W, pcap): see Rulebook.folded
-    in_idx = jnp.concatenate([in1, empty, in2]).reshape(*batch, W, pcap)
-    out_idx = jnp.concatenate([out1, empty, out2]).reshape(*batch, W, pcap)
+    init = (jnp.full((c * (P + 1), 2), N, jnp.int32), jnp.zeros((c,), jnp.int32))
+    buf, _ = jax.lax.fori_loop(0, n_chunks, body, init)
+    buf = buf.reshape(c, P + 1, 2)[:, :P]
+    # (c, B * pcap) lists, reshaped to (..., c, pcap): see Rulebook.folded
+    in_idx = buf[..., 0].reshape(*batch, c, pcap)
+    out_idx = buf[..., 1].reshape(*batch, c, pcap)
     counts = counts.reshape(*batch, W)
-    overflow = jnp.any(counts.at[..., c].set(0) > pcap, axis=-1)
+    overflow = jnp.any(counts[..., :c] > pcap, axis=-1)
     return Rulebook(table.reshape(*batch, n_in, W), in_idx, out_idx, counts, coords, mask,
                     overflow, window, 1, pad, True, n_in, in_shape, in_shape,
                     folded=B if batch else 0)

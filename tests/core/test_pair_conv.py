@@ -1,7 +1,7 @@
 """The chunked "gather_scatter" dataflow (core/pair_conv.py) against a full-length pass written
 here (bit-identical where the GEMMs have the same shapes; with many small chunks and a partial
-last one equal up to rounding), the folded stacked batch bit-identical to each sample, and its
-custom VJP against autodiff of the reference."""
+last one equal up to rounding), the folded stacked batch equal to each sample's own pass, and
+its custom VJP against autodiff of the reference."""
 
 import jax
 import jax.numpy as jnp
@@ -16,15 +16,17 @@ from ssconv_jax.core import pair_conv as pc
 def _full_length_pass(features, rb, kernel):
     """What the dataflow computed before chunking: the centre as a matmul (submanifold), then per
     offset in raster order one GEMM over the offset's whole (static-length) pair list and one
-    scatter-add. GEMMs of the same shape as the chunked pass's when a list fits one chunk."""
+    scatter-add. GEMMs of the same shape as the chunked pass's when a list fits one chunk.
+    Every offset's list, those after a submanifold centre swapped from those before it."""
     cap_out = rb.out_capacity
     W = rb.num_offsets
     centre = W // 2 if rb.submanifold else None
     out = features @ kernel[centre] if centre is not None else jnp.zeros((cap_out, kernel.shape[-1]))
+    ins, outs = rb.offset_lists()
     for o in range(W):
         if o != centre:
-            y = features.at[rb.in_idx[o]].get(mode="fill", fill_value=0) @ kernel[o]
-            out = out.at[rb.out_idx[o]].add(y, mode="drop")
+            y = features.at[ins[o]].get(mode="fill", fill_value=0) @ kernel[o]
+            out = out.at[outs[o]].add(y, mode="drop")
     return out
 
 
@@ -50,7 +52,7 @@ def test_chunked_pass_equals_full_length_pass(mode, monkeypatch):
         np.testing.assert_allclose(y, ref, rtol=0, atol=1e-5)
 
 
-def test_folded_batch_is_bit_identical_to_each_sample():
+def test_folded_batch_equals_each_sample():
     cases = [_case("submanifold", seed) for seed in (1, 2, 3)]
     feats = jnp.stack([st.features for st, _, _ in cases])
     rbs = jax.tree.map(lambda *a: jnp.stack(a), *[rb for _, rb, _ in cases])
@@ -58,20 +60,42 @@ def test_folded_batch_is_bit_identical_to_each_sample():
     y = pc.pair_conv_batched(feats, k, rbs.in_idx, rbs.out_idx, rbs.counts, submanifold=True,
                              cap_out=rbs.out_capacity)
     for i, (st, rb, _) in enumerate(cases):
-        np.testing.assert_array_equal(y[i], _full_length_pass(st.features, rb, k))
+        # to rounding: GEMMs over the folded rows (another M) may round differently on XLA:CPU
+        np.testing.assert_allclose(y[i], _full_length_pass(st.features, rb, k), rtol=0, atol=1e-5)
+        assert float(jnp.max(jnp.abs(y[i]))) > 1.0  # outputs that can be wrong
 
 
-def test_custom_vjp_matches_autodiff_of_the_reference(monkeypatch):
+def test_submanifold_lists_are_the_offsets_before_the_centre():
+    st, rb, k = _case("submanifold", seed=7)
+    assert rb.num_lists == 13 and rb.in_idx.shape[0] == 13
+    full_in, full_out = rb.offset_lists()
+    with pytest.raises(ValueError, match="in_idx lists 27 offsets"):
+        pc.pair_conv(st.features, k, full_in, full_out, rb.counts, submanifold=True,
+                     cap_out=rb.out_capacity)
+    # the swapped lists give the offsets after the centre: the full lists through the general
+    # (non-submanifold) path with the centre's pairs added as a matmul are the same conv
+    y = pc.pair_conv(st.features, k, rb.in_idx, rb.out_idx, rb.counts, submanifold=True,
+                     cap_out=rb.out_capacity)
+    k_off = k.at[13].set(0)
+    counts = rb.counts.at[13].set(0)
+    y_full = pc.pair_conv(st.features, k_off, full_in, full_out, counts, submanifold=False,
+                          cap_out=rb.out_capacity) + st.features @ k[13]
+    np.testing.assert_allclose(y, y_full, rtol=0, atol=1e-5)
+    assert float(jnp.max(jnp.abs(y))) > 1.0
+
+
+@pytest.mark.parametrize("mode", ["submanifold", "dilating"])
+def test_custom_vjp_matches_autodiff_of_the_reference(mode, monkeypatch):
     monkeypatch.setattr(pc, "CHUNK_ROWS", 6)
-    st, rb, k = _case("dilating", seed=4)
+    st, rb, k = _case(mode, seed=4)
     w = jax.random.normal(jax.random.key(9), (rb.out_capacity, 4))
 
     def loss(f, kk, conv):
         return jnp.sum(jnp.sin(conv(f, kk)) * w)
 
     def ours(f, kk):
-        return pc.pair_conv(f, kk, rb.in_idx, rb.out_idx, rb.counts, submanifold=False,
-                            cap_out=rb.out_capacity)
+        return pc.pair_conv(f, kk, rb.in_idx, rb.out_idx, rb.counts,
+                            submanifold=rb.submanifold, cap_out=rb.out_capacity, chunk="fixed")
 
     got = jax.grad(loss, argnums=(0, 1))(st.features, k, ours)
     want = jax.grad(loss, argnums=(0, 1))(st.features, k,

@@ -31,10 +31,17 @@ def _rulebook_pairs(rb):
     for p, o in zip(*np.nonzero(nb < rb.in_capacity), strict=True):
         table[(int(p), int(o))] = int(nb[p, o])
     lists = {}
+    all_in, all_out = rb.offset_lists()
+    assert all_in.shape[0] == rb.num_offsets
+    assert rb.num_lists == (rb.num_offsets // 2 if rb.submanifold else rb.num_offsets)
     for o in range(rb.num_offsets):
-        ins, outs = np.asarray(rb.in_idx[o]), np.asarray(rb.out_idx[o])
+        ins, outs = np.asarray(all_in[o]), np.asarray(all_out[o])
         valid = outs < rb.out_capacity
-        assert np.all(np.diff(outs[valid]) > 0), "output rows must be ascending per offset"
+        if o < rb.num_lists:  # listed offsets: valid output rows ascend
+            assert np.all(np.diff(outs[valid]) > 0), "output rows must be ascending per offset"
+            np.testing.assert_array_equal(ins, rb.in_idx[o])
+        else:  # the mirrors of a submanifold rulebook: each output row at most once
+            assert len(set(outs[valid].tolist())) == int(valid.sum())
         assert np.all(ins[~valid] == rb.in_capacity)
         for q, p in zip(ins[valid], outs[valid], strict=True):
             lists[(int(p), o)] = int(q)
@@ -112,9 +119,9 @@ def test_pool_3x3_stride2_matches_dense_and_large_grid_keys():
 
 
 def test_rows_out_of_key_order_and_the_searched_lookup(monkeypatch):
-    """Submanifold lists of -d are d's swapped when rows are in key order; shuffled rows take
-    the compaction of every offset instead. The dense-grid lookup and the sorted-key search give
-    the same table. Both checked against brute force."""
+    """Submanifold rulebooks list the offsets before the centre, whose swapped lists are those
+    of the offsets after it, in and out of key order. The dense-grid lookup and the sorted-key
+    search give the same table. Both checked against brute force."""
     from ssconv_jax.core import rulebook as R
 
     st, _ = random_sparse("1x0e", density=0.25, seed=5)
@@ -126,7 +133,7 @@ def test_rows_out_of_key_order_and_the_searched_lookup(monkeypatch):
     for s in (st, shuffled):
         rb = sj.conv_rulebook(s)
         ref = _brute_pairs(s.coords, np.asarray(s.mask), s.coords, np.asarray(s.mask), 3, 1, 1)
-        table, lists = _rulebook_pairs(rb)  # also checks valid output rows ascend per offset
+        table, lists = _rulebook_pairs(rb)  # also checks valid output rows ascend per list
         assert table == ref
         assert lists == {k: v for k, v in ref.items() if k[1] != 13}
     kw = dict(in_shape=shuffled.spatial_shape, window=3, stride=1, pad=1, submanifold=True,
@@ -151,7 +158,7 @@ def test_prefix_count_equals_cumsum():
 
 def _stacked_pair(shuffle: bool):
     """Two samples of different fill in one stacked batch; the first with rows out of key order
-    if ``shuffle`` (the mirrored lists then do not apply)."""
+    if ``shuffle``."""
     sts = [random_sparse("1x0e", density=d, seed=s)[0] for s, d in ((5, 0.25), (6, 0.1))]
     if shuffle:
         st = sts[0]
@@ -167,9 +174,9 @@ def _stacked_pair(shuffle: bool):
 def test_folded_stacked_rulebook_equals_vmapped_build(shuffle, dense, monkeypatch):
     """The default build of a stacked submanifold batch folds it: every per-sample field equals
     the vmapped (previous) build's, and each offset's one list over the folded rows is exactly
-    the vmapped build's per-sample lists merged (pair_conv.merge_batch), padding included (the
-    centre, the identity, has an empty list); with
-    rows in and out of key order, by the dense-grid lookup and by the sorted-key search."""
+    the vmapped build's per-sample lists merged (pair_conv.merge_batch), padding included (both
+    list the offsets before the centre only); with rows in and out of key order, by the
+    dense-grid lookup and by the sorted-key search."""
     from ssconv_jax.core import rulebook as R
     from ssconv_jax.core.pair_conv import merge_batch
 
@@ -184,12 +191,16 @@ def test_folded_stacked_rulebook_equals_vmapped_build(shuffle, dense, monkeypatc
     assert rb.folded == 2 and old.folded == 0
     for field in ("neighbors", "counts", "out_coords", "out_mask", "overflow"):
         np.testing.assert_array_equal(getattr(rb, field), getattr(old, field), err_msg=field)
-    n, W, P = rb.in_capacity, rb.num_offsets, rb.pair_capacity
+    n, L, P = rb.in_capacity, rb.num_lists, rb.pair_capacity
+    assert L == old.num_lists == rb.num_offsets // 2
     ins, outs, _ = merge_batch(old.in_idx, old.out_idx, old.counts, n, n)
-    listed = np.array([o for o in range(W) if o != W // 2])  # the centre (identity): no list
-    np.testing.assert_array_equal(rb.in_idx.reshape(W, 2 * P)[listed], ins[listed])
-    np.testing.assert_array_equal(rb.out_idx.reshape(W, 2 * P)[listed], outs[listed])
-    assert np.all(np.asarray(rb.in_idx.reshape(W, 2 * P)[W // 2]) == 2 * n)
+    np.testing.assert_array_equal(rb.in_idx.reshape(L, 2 * P), ins)
+    np.testing.assert_array_equal(rb.out_idx.reshape(L, 2 * P), outs)
+    # the lists of all offsets, folded: the centre's empty, the mirrors swapped
+    full_in, full_out = (a.reshape(2 * L + 1, 2 * P) for a in rb.offset_lists())
+    assert np.all(np.asarray(full_in[L]) == 2 * n) and np.all(np.asarray(full_out[L]) == 2 * n)
+    np.testing.assert_array_equal(full_in[L + 1:], outs[::-1])
+    np.testing.assert_array_equal(full_out[L + 1:], ins[::-1])
     for i, s in enumerate(sts):  # and the pairs are the brute-force ones
         ref = _brute_pairs(s.coords, np.asarray(s.mask), s.coords, np.asarray(s.mask), 3, 1, 1)
         nb = np.asarray(rb.neighbors[i])
@@ -209,7 +220,7 @@ def test_folded_pair_capacity_and_overflow(monkeypatch):
     _, batch = _stacked_pair(False)
     largest = sj.tight_pair_capacity(sj.conv_rulebook(batch), multiple=1)
     rb = sj.conv_rulebook(batch, pair_capacity=largest)
-    assert rb.folded == 2 and rb.in_idx.shape == (2, 27, largest)
+    assert rb.folded == 2 and rb.in_idx.shape == (2, 13, largest)
     assert not bool(np.any(rb.overflow))
     with pytest.raises(sj.CapacityOverflowError):
         sj.conv_rulebook(batch, pair_capacity=largest - 1)

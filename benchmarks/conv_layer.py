@@ -579,7 +579,11 @@ def main(argv=None):
     args.sweep_repeats = 2 if args.quick else 3
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
-    res = {"config": {**vars(args)},
+    # the output path relative to the repository (its name only if elsewhere): no machine paths
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = os.path.abspath(args.out)
+    out_rel = os.path.relpath(out, root) if out.startswith(root + os.sep) else os.path.basename(out)
+    res = {"config": {**vars(args), "out": out_rel},
            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                        "processor": platform.processor(), "python": platform.python_version(),
                        "jax": jax.__version__, "jax_backend": jax.default_backend(),

@@ -21,8 +21,9 @@ count. Build it once per resolution level and pass it to every layer of that lev
 Submanifold rulebooks list only the offsets before the centre: the centre is the identity,
 and the offsets d and -d hold the same pairs with in / out swapped, so the conv reads each of
 these lists twice (:class:`Rulebook`). Building, storing and copying half the lists, with no
-search or copy for the other half, made the stacked ``sparse_conv`` incl. rulebook on 32
-objects ~20 % faster, same bits (benchmarks/README.md).
+search or copy for the other half, took the stacked ``sparse_conv`` incl. rulebook on 32
+objects to 0.84-0.89x its time at 32 channels and 0.91-1.02x at 64, same bits
+(benchmarks/README.md).
 
 A stacked batch (B, N) of submanifold sites with B * N >= FOLD_MIN_ROWS is built *folded* (the
 default, :func:`build_policy`): the batch index goes into the key (b * cells + key) and the rows

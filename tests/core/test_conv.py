@@ -176,3 +176,27 @@ def test_folded_stacked_batch_equals_each_sample_and_dense(monkeypatch, dataflow
     one = sj.sparse_conv(batch, K).features
     np.testing.assert_allclose(y2[0], one, atol=2e-6)
     np.testing.assert_allclose(y2[1], one[::-1], atol=2e-6)
+
+
+@pytest.mark.parametrize("folded", [False, True])
+def test_rows_that_are_not_sites_come_out_as_zeros(folded, monkeypatch):
+    """apply_rulebook zeroes every row that is not an output site, whatever the input holds
+    there: every dataflow, one sample and a folded stacked batch, submanifold and dilating."""
+    from ssconv_jax.core import rulebook as R
+
+    if folded:
+        monkeypatch.setattr(R, "FOLD_MIN_ROWS", 0)
+    sts = [random_sparse("2x0e", density=0.2, seed=s)[0] for s in (3, 4)]
+    st = jax.tree.map(lambda *a: jnp.stack(a), *sts) if folded else sts[0]
+    garbage = st.features + jnp.where(st.mask[..., None], 0.0, 7.0)  # non-zero padding rows
+    K = np.random.default_rng(1).normal(size=(3, 3, 3, 2, 3)).astype(np.float32)
+    for mode in ("submanifold",) if folded else ("submanifold", "dilating"):
+        rb = sj.conv_rulebook(st, 3, mode, FULL)
+        assert bool(rb.folded) == folded
+        for df in sj.DATAFLOWS:
+            clean = np.asarray(sj.apply_rulebook(st.features, rb, K, df))
+            dirty = np.asarray(sj.apply_rulebook(garbage, rb, K, df))
+            out_mask = np.asarray(rb.out_mask)
+            assert np.all(dirty[~out_mask] == 0), (mode, df)
+            np.testing.assert_allclose(dirty, clean, rtol=0, atol=1e-5, err_msg=f"{mode} {df}")
+            assert np.abs(clean[out_mask]).max() > 0.5

@@ -107,20 +107,16 @@ def _table_batched(features, rulebook: Rulebook, kernel):
     return jnp.where(rulebook.out_mask[..., None], out.reshape(B, cap_out, -1), 0)
 
 
-def _segment_sum(rows, in_idx, out_idx, kernel, submanifold: bool, cap_out: int):
-    """The "segment_sum" dataflow: every listed offset gathered at once, one batched GEMM, one
-    ``segment_sum`` (in offset order); submanifold lists (the offsets before the centre) also
-    swapped, for the offsets after it, and the centre as a matmul."""
-    W, L = kernel.shape[0], in_idx.shape[0]
-    if submanifold:  # offset W-1-o holds o's pairs swapped; list them in offset order
-        in_idx, out_idx = (jnp.concatenate([in_idx, out_idx[::-1]]),
-                           jnp.concatenate([out_idx, in_idx[::-1]]))
-        kernel_l = jnp.concatenate([kernel[:L], kernel[L + 1:]])
-    else:
-        kernel_l = kernel
-    y = jnp.einsum("opc,ocd->opd", _gather(rows, in_idx), kernel_l).reshape(-1, kernel.shape[-1])
-    out = jax.ops.segment_sum(y, out_idx.reshape(-1), num_segments=cap_out + 1)[:cap_out]
-    return out + rows @ kernel[W // 2] if submanifold else out
+def _segment_sum(rows, rulebook: Rulebook, kernel, cap_out: int, lists_shape=None):
+    """The "segment_sum" dataflow: the lists of all offsets (``Rulebook.offset_lists``, viewed
+    as ``lists_shape`` (W, P') if given: a folded batch) gathered at once, one batched GEMM,
+    one ``segment_sum``; a submanifold centre (an empty list) as a matmul."""
+    ins, outs = rulebook.offset_lists()
+    if lists_shape is not None:
+        ins, outs = ins.reshape(lists_shape), outs.reshape(lists_shape)
+    y = jnp.einsum("opc,ocd->opd", _gather(rows, ins), kernel).reshape(-1, kernel.shape[-1])
+    out = jax.ops.segment_sum(y, outs.reshape(-1), num_segments=cap_out + 1)[:cap_out]
+    return out + rows @ kernel[kernel.shape[0] // 2] if rulebook.submanifold else out
 
 
 def apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str = DEFAULT_DATAFLOW,
@@ -158,7 +154,7 @@ def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
         out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
                         chunk=chunk)
     elif dataflow == "segment_sum":
-        out = _segment_sum(rows, ins, outs, kernel, True, B * n_in)
+        out = _segment_sum(rows, rulebook, kernel, B * n_in, (rulebook.num_offsets, B * P))
     else:
         raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
     return jnp.where(rulebook.out_mask[..., None], out.reshape(*batch, n_in, -1), 0)
@@ -191,8 +187,7 @@ def _apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
         out = pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
                         submanifold=rulebook.submanifold, cap_out=cap_out, chunk=chunk)
     elif dataflow == "segment_sum":
-        out = _segment_sum(features, rulebook.in_idx, rulebook.out_idx, kernel,
-                           rulebook.submanifold, cap_out)
+        out = _segment_sum(features, rulebook, kernel, cap_out)
     elif dataflow == "table":
         rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
         out = _table(rows, rulebook.neighbors, kernel)

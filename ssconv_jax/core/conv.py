@@ -150,10 +150,11 @@ def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
     rows = features.reshape(B * n_in, -1)
     ins, outs = rulebook.in_idx.reshape(L, B * P), rulebook.out_idx.reshape(L, B * P)
     counts = jnp.sum(rulebook.counts.reshape(B, -1), axis=0)
-    if dataflow == "gather_scatter":
+    if dataflow == "gather_scatter":  # masks its output itself
         out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
-                        chunk=chunk)
-    elif dataflow == "segment_sum":
+                        chunk=chunk, out_mask=rulebook.out_mask.reshape(B * n_in))
+        return out.reshape(*batch, n_in, -1)
+    if dataflow == "segment_sum":
         out = _segment_sum(rows, rulebook, kernel, B * n_in, (rulebook.num_offsets, B * P))
     else:
         raise ValueError(f"dataflow must be one of {DATAFLOWS + (AUTO_DATAFLOW,)}, got {dataflow!r}")
@@ -174,19 +175,20 @@ def _apply_rulebook(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
             return _table_batched(features, rulebook, kernel)
         if dataflow == "gather_scatter":
             features, kernel = _check(features, rulebook, kernel)
-            out = pair_conv_batched(features, kernel, rulebook.in_idx, rulebook.out_idx,
-                                    rulebook.counts, submanifold=rulebook.submanifold,
-                                    cap_out=rulebook.out_capacity, chunk=chunk)
-            return jnp.where(rulebook.out_mask[..., None], out, 0)
+            return pair_conv_batched(features, kernel, rulebook.in_idx, rulebook.out_idx,
+                                     rulebook.counts, submanifold=rulebook.submanifold,
+                                     cap_out=rulebook.out_capacity, chunk=chunk,
+                                     out_mask=rulebook.out_mask)
         return jax.vmap(lambda f, rb: _apply_rulebook(f, rb, kernel, dataflow, chunk))(
             features, rulebook)
     features, kernel = _check(features, rulebook, kernel)
     dtype = features.dtype
     cap_out = rulebook.out_capacity
-    if dataflow == "gather_scatter":
-        out = pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
-                        submanifold=rulebook.submanifold, cap_out=cap_out, chunk=chunk)
-    elif dataflow == "segment_sum":
+    if dataflow == "gather_scatter":  # masks its output itself
+        return pair_conv(features, kernel, rulebook.in_idx, rulebook.out_idx, rulebook.counts,
+                         submanifold=rulebook.submanifold, cap_out=cap_out, chunk=chunk,
+                         out_mask=rulebook.out_mask)
+    if dataflow == "segment_sum":
         out = _segment_sum(features, rulebook, kernel, cap_out)
     elif dataflow == "table":
         rows = jnp.concatenate([features, jnp.zeros((1, features.shape[1]), dtype)])
@@ -233,5 +235,5 @@ def sparse_conv(
     elif rulebook.window != kernel.shape[0]:
         raise ValueError(f"rulebook window {rulebook.window} != kernel size {kernel.shape[0]}")
     out = apply_rulebook(st.features, rulebook, kernel, dataflow)
-    result = rulebook.output_tensor(out, irreps_out)
+    result = rulebook.output_tensor(out, irreps_out, zero_padding=False)  # zero already
     return result.replace(overflow=result.overflow | st.overflow)

@@ -158,11 +158,14 @@ def _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in, cap_out, chun
     return q, offsets, ks, jnp.concatenate([n_chunks, n_chunks[::-1]]), pick
 
 
-def _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
+def _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out, chunk):
     q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold,
                                              features.shape[0], cap_out, chunk)
     if submanifold:
+        # masked here, where the loop's accumulator starts, rather than on the loop's result:
+        # the result is then the output buffer, not a second (cap_out, C_out) one
         out = features @ kernel[kernel.shape[0] // 2]
+        out = out if out_mask is None else jnp.where(out_mask[:, None], out, 0)
     else:
         out = jnp.zeros((cap_out, kernel.shape[-1]), features.dtype)
 
@@ -186,15 +189,17 @@ def _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, ch
     return out
 
 
-def _backward(features, kernel, in_idx, out_idx, counts, submanifold, g, chunk):
+def _backward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, g, chunk):
     n_in, cap_out = features.shape[0], g.shape[0]
     q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in,
                                              cap_out, chunk)
     d_kernel = jnp.zeros_like(kernel)
     if submanifold:
         centre = kernel.shape[0] // 2
-        d_feat = g @ kernel[centre].T
-        d_kernel = d_kernel.at[centre].set(features.T @ g)
+        # the forward's mask (the pairs read valid output rows only)
+        g_c = g if out_mask is None else jnp.where(out_mask[:, None], g, 0)
+        d_feat = g_c @ kernel[centre].T
+        d_kernel = d_kernel.at[centre].set(features.T @ g_c)
     else:
         d_feat = jnp.zeros_like(features)
 
@@ -216,27 +221,31 @@ def _backward(features, kernel, in_idx, out_idx, counts, submanifold, g, chunk):
     return d_feat, d_kernel.at[jnp.asarray(offsets)].set(d_ks)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _pair_conv(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
-    return _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7, 8))
+def _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out, chunk):
+    return _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
+                    chunk)
 
 
-def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk):
-    out = _forward(features, kernel, in_idx, out_idx, counts, submanifold, cap_out, chunk)
-    return out, (features, kernel, in_idx, out_idx, counts)
+def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
+                   chunk):
+    out = _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
+                   chunk)
+    return out, (features, kernel, in_idx, out_idx, counts, out_mask)
 
 
 def _pair_conv_bwd(submanifold, cap_out, chunk, res, g):
-    features, kernel, in_idx, out_idx, counts = res
-    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, submanifold, g, chunk)
-    return d_feat, d_kernel, None, None, None  # integer pair lists: no cotangent
+    features, kernel, in_idx, out_idx, counts, out_mask = res
+    d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, out_mask,
+                                 submanifold, g, chunk)
+    return d_feat, d_kernel, None, None, None, None  # integer lists, bool mask: no cotangent
 
 
 _pair_conv.defvjp(_pair_conv_fwd, _pair_conv_bwd)
 
 
 def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, cap_out: int,
-              chunk: int | str | None = None):
+              chunk: int | str | None = None, out_mask=None):
     """out (cap_out, C_out) = sum over offsets o and valid pairs (i, p) of features[i] @ kernel[o]
     scattered to row p.
 
@@ -246,7 +255,10 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
     (may exceed P on overflow: only P are used; the first L are read). ``submanifold``
     (n_in == cap_out): the centre offset is the identity, done as one matmul over all rows, and
     the lists are those of the L = W // 2 offsets before it, each also read swapped for its
-    mirror offset W-1-o; otherwise L = W. Rows that are not output sites are not masked here.
+    mirror offset W-1-o; otherwise L = W. ``out_mask`` (cap_out,) bool (optional, submanifold):
+    the output sites; the centre's matmul is zeroed on the other rows, which no pair reaches,
+    so they come out as zeros (without it, a non-site row holds its centre product; other
+    rulebooks' non-site rows are zero either way, since only output sites have pairs).
     ``chunk``: pairs per loop iteration, or a policy of :data:`CHUNKINGS` (None: the one of
     :func:`chunking`, "auto" by default); any choice gives the same result to float rounding.
     """
@@ -263,16 +275,16 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
         chunk = chunk_rows(in_idx.shape[-1], kernel.shape[-2], kernel.shape[-1])
     elif isinstance(chunk, str):
         raise ValueError(f"chunk: unknown policy {chunk!r}; choose one of {CHUNKINGS} or an int")
-    return _pair_conv(features, kernel, in_idx, out_idx, counts, bool(submanifold), int(cap_out),
-                      chunk)
+    return _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, bool(submanifold),
+                      int(cap_out), chunk)
 
 
 def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold: bool,
-                      cap_out: int, chunk: int | str | None = None):
+                      cap_out: int, chunk: int | str | None = None, out_mask=None):
     """:func:`pair_conv` on a stacked batch: features (B, n_in, C_in), lists (B, L, P), counts
-    (B, W); returns (B, cap_out, C_out), each sample equal to its own :func:`pair_conv`
-    to rounding (the GEMMs over the folded rows have another shape; on XLA:CPU they may round
-    differently).
+    (B, W), out_mask (B, cap_out) or None; returns (B, cap_out, C_out), each sample equal to
+    its own :func:`pair_conv` to rounding (the GEMMs over the folded rows have another shape;
+    on XLA:CPU they may round differently).
 
     The batch is folded into the rows and each offset's per-sample valid prefixes are merged
     into one list (sample b's pairs at positions sum_{b' < b} counts[b', o] + j, still
@@ -280,8 +292,9 @@ def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold:
     """
     B, n_in, c_in = features.shape
     ins, outs, totals = merge_batch(in_idx, out_idx, counts, n_in, cap_out)
+    mask = None if out_mask is None else out_mask.reshape(B * cap_out)
     out = pair_conv(features.reshape(B * n_in, c_in), kernel, ins, outs, totals,
-                    submanifold=submanifold, cap_out=B * cap_out, chunk=chunk)
+                    submanifold=submanifold, cap_out=B * cap_out, chunk=chunk, out_mask=mask)
     return out.reshape(B, cap_out, -1)
 
 

@@ -183,9 +183,13 @@ class Rulebook:
         full_out = jnp.concatenate([outs, empty, ins[..., ::-1, :]], axis=-2)
         return (full_in.reshape(*batch, 2 * L + 1, P), full_out.reshape(*batch, 2 * L + 1, P))
 
-    def output_tensor(self, features, irreps) -> SparseTensor:
-        """A SparseTensor on this rulebook's output sites with the given features."""
-        features = jnp.where(self.out_mask[..., None], features, 0)
+    def output_tensor(self, features, irreps, *, zero_padding: bool = True) -> SparseTensor:
+        """A SparseTensor on this rulebook's output sites with the given features, zeroed on
+        the rows that are not output sites (``zero_padding=False``: the caller guarantees they
+        are zero already, as ``conv.apply_rulebook``'s outputs are; this saves a pass over the
+        rows and a second buffer of them)."""
+        if zero_padding:
+            features = jnp.where(self.out_mask[..., None], features, 0)
         return SparseTensor(
             self.out_coords, features, self.out_mask, self.overflow, irreps, self.out_shape
         )

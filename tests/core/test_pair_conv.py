@@ -105,6 +105,40 @@ def test_custom_vjp_matches_autodiff_of_the_reference(mode, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+def test_out_mask_zeroes_non_sites_forward_and_backward(monkeypatch):
+    """The mask applied inside the op (on the centre's matmul) against masking its result: the
+    same outputs and gradients, with garbage in the features' padding rows."""
+    monkeypatch.setattr(pc, "CHUNK_ROWS", 6)
+    st, rb, k = _case("submanifold", seed=6)
+    mask = np.asarray(rb.out_mask)
+    assert 0 < mask.sum() < mask.size
+    f = st.features + jnp.where(st.mask[:, None], 0.0, 3.0)  # non-zero padding rows
+    w = jax.random.normal(jax.random.key(2), (rb.out_capacity, 4))
+
+    def conv(ff, kk, inside):
+        y = pc.pair_conv(ff, kk, rb.in_idx, rb.out_idx, rb.counts, submanifold=True,
+                         cap_out=rb.out_capacity, chunk="fixed",
+                         out_mask=rb.out_mask if inside else None)
+        return y if inside else jnp.where(rb.out_mask[:, None], y, 0)
+
+    y = conv(f, k, True)
+    assert float(jnp.max(jnp.abs(conv(f, k, False) - y))) == 0.0
+    assert not np.any(np.asarray(y)[~mask]) and float(jnp.max(jnp.abs(y))) > 1.0
+    unmasked = pc.pair_conv(f, k, rb.in_idx, rb.out_idx, rb.counts, submanifold=True,
+                            cap_out=rb.out_capacity)
+    assert np.any(np.asarray(unmasked)[~mask])  # without the mask, padding rows hold products
+
+    def loss(ff, kk, inside):
+        return jnp.sum(jnp.sin(conv(ff, kk, inside)) * w)
+
+    got = jax.grad(loss, argnums=(0, 1))(f, k, True)
+    want = jax.grad(loss, argnums=(0, 1))(f, k, False)
+    for a, b in zip(got, want, strict=True):
+        assert float(jnp.max(jnp.abs(b))) > 0.1
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    assert not np.any(np.asarray(got[0])[~mask])  # padding rows get no feature gradient
+
+
 def test_chunk_rows_rule():
     # powers of two within [MIN_CHUNK_ROWS, CHUNK_ROWS], never past the list
     for P, c_in, c_out in [(8960, 32, 38), (3840, 64, 76), (512, 128, 304), (20, 4, 4)]:

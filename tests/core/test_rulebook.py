@@ -224,3 +224,9 @@ def test_folded_pair_capacity_and_overflow(monkeypatch):
     assert not bool(np.any(rb.overflow))
     with pytest.raises(sj.CapacityOverflowError):
         sj.conv_rulebook(batch, pair_capacity=largest - 1)
+    # under jit the flag travels instead, and the counts stay the true ones (pairs dropped from
+    # the lists included), so tight_pair_capacity still says what would have fitted
+    small = jax.jit(lambda b: sj.conv_rulebook(b, pair_capacity=largest - 1))(batch)
+    assert bool(np.any(small.overflow))
+    np.testing.assert_array_equal(small.counts, rb.counts)
+    assert sj.tight_pair_capacity(small, multiple=1) == largest

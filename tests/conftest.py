@@ -20,11 +20,15 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 
 # Compilation is most of this suite's time (many tiny networks, each run a few times), and
 # XLA's backend (LLVM) optimisation is most of a compilation, so the tests compile with it off:
-# the same computations, less optimised machine code. XLA_FLAGS that set the level win (e.g.
-# --xla_backend_optimization_level=3 tests the code as users run it); subprocesses inherit it.
+# the same computations, less optimised machine code. The fusions are emitted by XLA:CPU's
+# elemental emitter instead of its MLIR fusion emitters, which compile slower (the models' and
+# layers' tests took 82 % of the CPU time with it, same results). XLA_FLAGS that set either
+# win (e.g. --xla_backend_optimization_level=3 tests the code as users run it); subprocesses
+# inherit them.
+_TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
 _FLAGS = os.environ.get("XLA_FLAGS", "")
-if "xla_backend_optimization_level" not in _FLAGS:
-    os.environ["XLA_FLAGS"] = f"{_FLAGS} --xla_backend_optimization_level=0".strip()
+os.environ["XLA_FLAGS"] = " ".join(
+    [_FLAGS] + [f"--{k}={v}" for k, v in _TEST_XLA_FLAGS.items() if k not in _FLAGS]).strip()
 
 
 def pytest_unconfigure(config):

@@ -39,8 +39,9 @@ pytestmark = pytest.mark.xdist_group("parallel")
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
 BATCH = 4
-#: the subprocess's XLA flags: 2 host devices; no backend optimisation (compiles much faster)
-SUBPROCESS_XLA_FLAGS = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
+#: the subprocess's XLA flags: 2 host devices, compiled as in conftest.py (much faster)
+SUBPROCESS_XLA_FLAGS = ("--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0 "
+                        "--xla_cpu_use_fusion_emitters=false")
 
 
 def batch_fn(step: int) -> dict:

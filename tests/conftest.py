@@ -21,9 +21,9 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 # Compilation is most of this suite's time (many tiny networks, each run a few times), and
 # XLA's backend (LLVM) optimisation is most of a compilation, so the tests compile with it off:
 # the same computations, less optimised machine code. The fusions are emitted by XLA:CPU's
-# elemental emitter instead of its MLIR fusion emitters, which compile slower (the models' and
-# layers' tests took 82 % of the CPU time with it, same results). XLA_FLAGS that set either
-# win (e.g. --xla_backend_optimization_level=3 tests the code as users run it); subprocesses
+# elemental emitter instead of its MLIR fusion emitters, which compile slower (with the
+# elemental one the models' and layers' tests took 82 % of the CPU time and passed alike).
+# XLA_FLAGS that set either win (README: how to test the code as users run it); subprocesses
 # inherit them.
 _TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
 _FLAGS = os.environ.get("XLA_FLAGS", "")

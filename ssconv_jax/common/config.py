@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 import sys
 import types
@@ -42,8 +43,8 @@ class ConfigError(ValueError):
 
 def check_min_int(where: str, value, minimum: int) -> None:
     """ConfigError ``"<where>: must be an integer >= <minimum>, got <value>"`` unless ``value`` is
-    an int (not a bool) of at least ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    an integer (a Python or numpy int, not a bool) of at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise ConfigError(f"{where}: must be an integer >= {minimum}, got {value!r}")
 
 

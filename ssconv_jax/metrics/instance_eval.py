@@ -311,8 +311,7 @@ def evaluate_predictor(predict_fn: Callable[[dict], object], samples_or_dataset,
     check_choice("on_empty", on_empty, ("raise", "skip", "exclude", "fail"))
     for name, value in (("batch_size", batch_size), ("n_points", n_points),
                         ("n_model_points", n_model_points)):
-        if int(value) != value or value <= 0:
-            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+        check_min_int(name, value, 1)
     if not k > 0:
         raise ValueError(f"k: must be > 0, got {k!r}")
     if not callable(predict_fn):

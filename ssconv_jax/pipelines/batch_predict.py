@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from ssconv_jax.common.config import check_min_int
 from ssconv_jax.common.inflight import DEFAULT_IN_FLIGHT, in_flight_map
 from ssconv_jax.data.batching import choose_indices
 from ssconv_jax.pipelines.scaffold import checked_predictor, object_index
@@ -63,8 +64,7 @@ def predict_in_batches(detections: Sequence, rows: list[dict], apply, variables,
     "first_batch_s", "predict_s" (seconds of the whole loop, first batch included)}; warns when more
     than :data:`MAX_DROPPED_FRACTION` of some detections' points fell outside the grid
     (``units_hint`` says what to check)."""
-    if int(batch_size) != batch_size or batch_size < 1:
-        raise ValueError(f"batch_size: must be a positive integer, got {batch_size!r}")
+    check_min_int("batch_size", batch_size, 1)
     run = checked_predictor(apply, variables, model_keys, tuple(out_keys) + ("n_dropped",))
     todo = [i for i, d in enumerate(detections) if not d.lost]
     index = object_index([detections[i].obj_id for i in todo], object_ids) if todo else []

@@ -8,7 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from ssconv_jax.common.config import ConfigError, ConfigMixin, config_from_dict, config_to_dict
+from ssconv_jax.common.config import (
+    ConfigError,
+    ConfigMixin,
+    check_min_int,
+    config_from_dict,
+    config_to_dict,
+)
 
 
 @dataclasses.dataclass
@@ -78,3 +84,11 @@ def test_load_reads_yaml(tmp_path):
     path.write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="expected a mapping"):
         Outer.load(path)
+
+
+def test_check_min_int_takes_python_and_numpy_ints_only():
+    for ok in (1, 7, np.int64(3), np.int32(1)):
+        check_min_int("n", ok, 1)
+    for bad in (0, -2, np.int64(0), 2.0, 2.5, True, "3", None):
+        with pytest.raises(ConfigError, match=r"^n: must be an integer >= 1, got"):
+            check_min_int("n", bad, 1)

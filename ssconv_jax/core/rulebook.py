@@ -333,19 +333,32 @@ def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap)
     return neighbors, out_coords, out_mask, site_overflow
 
 
+def _append_pairs(buf, ins, rows, filled, none: int, cap: int):
+    """Append the found pairs of a block of output rows to per-offset pair lists.
+
+    ``buf`` (n_off * (cap + 1), 2) int32: offset o's list of (in, out) rows at o * (cap + 1),
+    with a spare slot at its end that takes the pairs beyond ``cap`` (dropped; the caller flags
+    the overflow); ``ins`` (n_off, R) input rows of output rows ``rows`` (R,) (``none``: no
+    pair); ``filled`` (n_off,) pairs already listed. Counts with a matmul prefix count and
+    writes one 2-wide 1-D scatter (XLA:CPU's cumsum and 2-index scatters are slow). Returns
+    (buf, filled + pairs found)."""
+    found = ins < none
+    slot = filled[:, None] + prefix_count(found) - 1
+    base = (jnp.arange(found.shape[0], dtype=jnp.int32) * (cap + 1))[:, None]
+    idx = base + jnp.where(found & (slot < cap), slot, cap)
+    pairs = jnp.stack([ins, jnp.broadcast_to(rows, found.shape)], axis=-1)
+    buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
+    return buf, filled + jnp.sum(found, axis=1, dtype=jnp.int32)
+
+
 def _compact_fast(neighbors, *, offsets, n_in, out_cap, pcap):
-    """:func:`_compact` with a matmul prefix count and a 1-D scatter of (in, out) rows (same
-    lists; ~2x faster on XLA:CPU, whose cumsum and 2-index scatters are slow)."""
+    """:func:`_compact` by :func:`_append_pairs` over all output rows at once (same lists;
+    ~2x faster on XLA:CPU)."""
     sel = neighbors[:, jnp.asarray(offsets, jnp.int32)].T  # (n_off, cap_out)
-    found = sel < n_in
-    n_off = found.shape[0]
-    slot = prefix_count(found) - 1
-    base = (jnp.arange(n_off, dtype=jnp.int32) * (pcap + 1))[:, None]
-    idx = base + jnp.where(found & (slot < pcap), slot, pcap)  # pcap = dropped (a spare slot)
-    rows = jnp.broadcast_to(jnp.arange(out_cap, dtype=jnp.int32), found.shape)
-    pairs = jnp.stack([sel, rows], axis=-1).reshape(-1, 2)
+    n_off = sel.shape[0]
     buf = jnp.broadcast_to(jnp.asarray([n_in, out_cap], jnp.int32), (n_off * (pcap + 1), 2))
-    buf = buf.at[idx.reshape(-1)].set(pairs, mode="promise_in_bounds")
+    buf, _ = _append_pairs(buf, sel, jnp.arange(out_cap, dtype=jnp.int32),
+                           jnp.zeros((n_off,), jnp.int32), n_in, pcap)
     buf = buf.reshape(n_off, pcap + 1, 2)[:, :pcap]
     return buf[..., 0], buf[..., 1]
 
@@ -403,20 +416,13 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
     counts = jnp.concatenate([h, n_rows, h[:, ::-1]], axis=1)  # (B, W)
     # the pair lists of the offsets before the centre (the rest are these swapped: Rulebook):
     # a loop over the valid rows only, compacting into one (c * (P + 1), 2) buffer of (in, out)
-    # rows (P: a spare slot per offset for the dropped entries; one 2-wide scatter per chunk
-    # is cheaper on XLA:CPU than two 1-D ones)
-    base = (jnp.arange(c, dtype=jnp.int32) * (P + 1))[:, None]
-
+    # rows (:func:`_append_pairs`: one 2-wide scatter per chunk is cheaper on XLA:CPU than two
+    # 1-D ones)
     def body(k, carry):
         buf, filled = carry
         rows = jax.lax.dynamic_slice(valid_rows, (k * R,), (R,))
         ins = half.at[rows].get(mode="fill", fill_value=N).T  # (c, R) folded rows
-        f = ins < N
-        slot = filled[:, None] + prefix_count(f) - 1
-        idx = base + jnp.where(f & (slot < P), slot, P)
-        pairs = jnp.stack([ins, jnp.broadcast_to(rows, f.shape)], axis=-1)
-        buf = buf.at[idx.reshape(-1)].set(pairs.reshape(-1, 2), mode="promise_in_bounds")
-        return buf, filled + jnp.sum(f, axis=1, dtype=jnp.int32)
+        return _append_pairs(buf, ins, rows, filled, N, P)
 
     init = (jnp.full((c * (P + 1), 2), N, jnp.int32), jnp.zeros((c,), jnp.int32))
     buf, _ = jax.lax.fori_loop(0, n_chunks, body, init)

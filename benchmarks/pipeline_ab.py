@@ -88,9 +88,9 @@ def main() -> None:
 
     run = instance_cpu().run
     objects = run.objects
-    if args.data is None:
-        from plain12_table import MODES, ensure_data
+    from plain12_table import MODES, ensure_data, recorded_path
 
+    if args.data is None:
         args.data = ensure_data(os.path.join(args.work, "data_quick"), MODES["quick"]["synth"])
     samples = load_split(args.data, run.train_split, objects, run.mask, progress=False)
     model = fill_capacities(dataclasses.replace(run.model, object_ids=objects), samples,
@@ -105,7 +105,8 @@ def main() -> None:
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                        "device": jax.devices()[0].device_kind, "jax": jax.__version__,
                        "loadavg_start": list(os.getloadavg())},
-           "data": args.data, "batch": run.train.batch_size, "repeats": R, "old_path": OLD_PATH,
+           "data": recorded_path(args.data, args.work), "batch": run.train.batch_size, "repeats": R,
+           "old_path": OLD_PATH,
            "config": model.to_dict()}
     print(f"pipeline_ab: batch {run.train.batch_size}, {R} repeats, load {os.getloadavg()[0]:.1f}",
           flush=True)

@@ -58,6 +58,18 @@ def log(msg: str) -> None:
     print(msg, flush=True)
 
 
+def recorded_path(path: str, work: str | None = None) -> str:
+    """``path`` as a result file records it, without this machine's folders: relative to the
+    repository if inside it, ``<work>/...`` if under the ``--work`` folder, else its name."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.abspath(path)
+    if path.startswith(root + os.sep):
+        return os.path.relpath(path, root)
+    if work and path.startswith(os.path.abspath(work) + os.sep):
+        return "<work>/" + os.path.relpath(path, os.path.abspath(work))
+    return os.path.basename(path)
+
+
 def count(tree) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
 
@@ -169,6 +181,7 @@ def main() -> None:
     log(f"{len(train_s)} training and {len(test_s)} test clouds")
 
     # ---- train and evaluate each variant (same data, same budget, same seed)
+    run_dirs = {}
     for v in variants:
         t0 = time.time()
         run_dir = os.path.join(args.work, f"run_{mode_name}_{v}")
@@ -188,7 +201,8 @@ def main() -> None:
             "train_seconds": t_train, "compile_count": summ.get("compile_count"),
             "loss_first": losses[0] if losses else None, "loss_last": losses[-1] if losses else None,
             "train_loop_seconds": summ.get("seconds"),
-            "step_median_s": _step_time(rows), "run_dir": run_dir}
+            "step_median_s": _step_time(rows), "run_dir": recorded_path(run_dir, args.work)}
+        run_dirs[v] = run_dir
         log(f"  {NAMES[v]:10s} ADD(S) {100 * ev.mean_accuracy:5.1f} %  trained in {t_train:.0f} s "
             f"(compiles {summ.get('compile_count')})")
 
@@ -197,7 +211,7 @@ def main() -> None:
     pick = [test_s[i % len(test_s)] for i in range(args.fps_batch)]
     fwd = {}
     for v in variants:
-        net, variables, cfg = load_instance_model(res["variants"][v]["run_dir"], "latest")
+        net, variables, cfg = load_instance_model(run_dirs[v], "latest")
         b = add_model_inputs(collate([make_example(s, rng, cfg.model.encoder.n_points, 16) for s in pick]),
                              cfg.model.object_ids)
         inputs = [jnp.asarray(b[k]) for k in MODEL_KEYS]

@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import jax  # noqa: E402
 import plain12_table  # noqa: E402
-from plain12_table import RESULTS, _step_time, ensure_data, log, machine_info  # noqa: E402
+from plain12_table import RESULTS, _step_time, ensure_data, log, machine_info, recorded_path  # noqa: E402
 
 NAMES = {"ss": "SS-Conv", "sp": "SP-Conv", "st": "ST-Conv", "dense": "Dense-Conv"}
 HEADS = {"equivariant": "equivariant", "mlp": "MLP"}  # one stage
@@ -213,7 +213,8 @@ def main() -> None:
                    "per_object_b": acc["b"]["per_object"],
                    "kept": acc["b"]["add_s"] / acc["a"]["add_s"] if acc["a"]["add_s"] else None,
                    "step_median_s": _step_time(rows), "train_seconds": t_train,
-                   "compile_count": summ.get("compile_count"), "run_dir": run_dir,
+                   "compile_count": summ.get("compile_count"),
+                   "run_dir": recorded_path(run_dir, args.work),
                    "date": datetime.datetime.now().isoformat(timespec="seconds"),
                    "loadavg": list(os.getloadavg())}
             res["rows"].append(row)

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from ssconv_jax.core.checks import as_irreps
-from ssconv_jax.core.pair_conv import current_chunking, pair_conv, pair_conv_batched
+from ssconv_jax.core.pair_conv import current_chunking, gather_rows, pair_conv, pair_conv_batched
 from ssconv_jax.core.rulebook import Rulebook, conv_rulebook
 from ssconv_jax.core.sparse import SparseTensor
 
@@ -43,11 +43,6 @@ DEFAULT_DATAFLOW = "gather_scatter"
 AUTO_DATAFLOW = "auto"  # per rulebook: see the module docstring
 #: what "auto" runs, by rulebook kind (the one home of the choice)
 AUTO_DATAFLOWS = {"submanifold": "gather_scatter", "dilating": "gather_scatter"}
-
-
-def _gather(x, idx):
-    """Rows x[idx] with zeros where idx is out of range (padding pairs)."""
-    return x.at[idx].get(mode="fill", fill_value=0)
 
 
 #: Bytes of one gathered block of the "table" dataflow: (rows, W * C_in) with rows chosen so
@@ -114,7 +109,7 @@ def _segment_sum(rows, rulebook: Rulebook, kernel, cap_out: int, lists_shape=Non
     ins, outs = rulebook.offset_lists()
     if lists_shape is not None:
         ins, outs = ins.reshape(lists_shape), outs.reshape(lists_shape)
-    y = jnp.einsum("opc,ocd->opd", _gather(rows, ins), kernel).reshape(-1, kernel.shape[-1])
+    y = jnp.einsum("opc,ocd->opd", gather_rows(rows, ins), kernel).reshape(-1, kernel.shape[-1])
     out = jax.ops.segment_sum(y, outs.reshape(-1), num_segments=cap_out + 1)[:cap_out]
     return out + rows @ kernel[kernel.shape[0] // 2] if rulebook.submanifold else out
 

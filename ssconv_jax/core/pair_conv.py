@@ -37,8 +37,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["CHUNKINGS", "CHUNK_ROWS", "chunk_rows", "chunking", "current_chunking", "pair_conv",
-           "pair_conv_batched"]
+__all__ = ["CHUNKINGS", "CHUNK_ROWS", "chunk_rows", "chunking", "current_chunking", "gather_rows",
+           "pair_conv", "pair_conv_batched"]
 
 #: The largest chunk, and the one chunk size of ``chunking("fixed")`` (the only one before the
 #: adaptive rule): 4096 measured 2.2-2.5x faster than the full-length pass on 104k surface
@@ -119,7 +119,7 @@ def _chunks(idx, counts, pad_value, chunk):
     return idx, q, n_chunks
 
 
-def _gather(x, idx):
+def gather_rows(x, idx):
     """Rows x[idx] with zeros where idx is out of range (padding pairs). (Measured: appending a
     zero row and gathering / scattering with ``promise_in_bounds`` was slower, from the copies.)"""
     return x.at[idx].get(mode="fill", fill_value=0)
@@ -209,9 +209,9 @@ def _backward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, 
         def body(j, carry):
             d_f, d_k = carry
             i_, o_ = pick(t, j)
-            g_ = _gather(g, o_)  # padding rows read zeros
+            g_ = gather_rows(g, o_)  # padding rows read zeros
             d_f = d_f.at[i_].add(g_ @ k.T, mode="drop")  # input rows are not sorted
-            return d_f, d_k + _gather(features, i_).T @ g_
+            return d_f, d_k + gather_rows(features, i_).T @ g_
 
         d_feat, d_k = jax.lax.fori_loop(0, n, body, (d_feat, jnp.zeros_like(k)))
         return d_feat, d_k

@@ -25,7 +25,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 
@@ -36,7 +35,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from plain12_table import MODES, RESULTS, device_peak, ensure_data, log, memory_of  # noqa: E402
+from plain12_table import MODES, RESULTS, device_peak, ensure_data, log, machine_info, memory_of  # noqa: E402
+
+from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
 
 NETS = {"quick": ("plain12", "plain24lite", "res24lite"), "full": ("plain12", "plain24", "res24lite")}
 BATCHES = {"quick": (1, 4, 16, 64), "full": tuple(2**k for k in range(10))}
@@ -59,6 +60,7 @@ def main() -> None:
     ap.add_argument("--mem-cap", type=float, default=24.0, help="GiB (XLA estimate)")
     ap.add_argument("--work", default="/tmp/ssconv_plain12")
     args = ap.parse_args()
+    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.configs import EncoderConfig, HeadConfig, InstancePoseConfig
@@ -78,9 +80,7 @@ def main() -> None:
     test_s = load_split(data, "test", objects, progress=False)
     res = {"benchmark": "batch_scaling", "mode": mode_name,
            "date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
-                       "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
+           "machine": machine_info(),
            "config": {"model": mode["model"], "batches": list(batches), "repeats": args.repeats,
                       "time_cap_s": time_cap, "mem_cap_gib": args.mem_cap},
            "curves": {}}

@@ -27,6 +27,11 @@ Then sweeps (flat batch, default dataflow, 64 channels): time vs number of activ
 time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
 and ``conv_layer.png``.
 
+Like the ``ssconv-jax`` command, the benchmark first makes the process keep its freed host
+memory (``ssconv_jax.retain_host_memory``: XLA:CPU's large buffers are then not faulted in again
+at every call); ``SSCONV_JAX_SYSTEM_MALLOC=1`` times glibc's defaults instead. The JSON's
+``machine.host_memory`` says which.
+
     python3 benchmarks/conv_layer.py --quick     # a few minutes
     python3 benchmarks/conv_layer.py             # full (under ~15 min on 2 cores)
 """
@@ -44,13 +49,16 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import trimesh  # noqa: E402
+from plain12_table import host_memory_info  # noqa: E402
 from trimesh.transformations import random_rotation_matrix, rotation_matrix  # noqa: E402
 
 import ssconv_jax as ss  # noqa: E402
+from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
 from ssconv_jax.core.conv import DEFAULT_DATAFLOW  # noqa: E402
 from ssconv_jax.core.rulebook import build_policy  # noqa: E402
 
@@ -575,6 +583,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(RESULTS, "conv_layer.json"))
     args = p.parse_args(argv)
+    retain_host_memory()  # as the ssconv-jax command does; SSCONV_JAX_SYSTEM_MALLOC=1: glibc's own
     args.repeats = args.repeats or (3 if args.quick else 5)
     args.sweep_repeats = 2 if args.quick else 3
     t0 = time.time()
@@ -588,7 +597,7 @@ def main(argv=None):
                        "processor": platform.processor(), "python": platform.python_version(),
                        "jax": jax.__version__, "jax_backend": jax.default_backend(),
                        "e3nn_jax": _version("e3nn-jax"), "torch": _version("torch"),
-                       "spconv": _version("spconv"),
+                       "spconv": _version("spconv"), **host_memory_info(),
                        "date": datetime.datetime.now().isoformat(timespec="seconds"),
                        "loadavg_start": list(os.getloadavg())},
            "default_dataflow": DEFAULT_DATAFLOW, "layers": []}

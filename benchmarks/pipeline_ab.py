@@ -32,7 +32,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 
@@ -43,6 +42,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
+from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -78,6 +79,7 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/ssconv_plain12")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
+    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.models.instance import InstancePoseNet
     from ssconv_jax.pipelines.instance_run import load_split
@@ -88,7 +90,7 @@ def main() -> None:
 
     run = instance_cpu().run
     objects = run.objects
-    from plain12_table import MODES, ensure_data, recorded_path
+    from plain12_table import MODES, ensure_data, machine_info, recorded_path
 
     if args.data is None:
         args.data = ensure_data(os.path.join(args.work, "data_quick"), MODES["quick"]["synth"])
@@ -102,9 +104,7 @@ def main() -> None:
                          run.vote_weight, noise=run.sensor_noise)
     R = args.repeats
     res = {"benchmark": "pipeline_ab", "date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "device": jax.devices()[0].device_kind, "jax": jax.__version__,
-                       "loadavg_start": list(os.getloadavg())},
+           "machine": machine_info(),
            "data": recorded_path(args.data, args.work), "batch": run.train.batch_size, "repeats": R,
            "old_path": OLD_PATH,
            "config": model.to_dict()}

@@ -41,7 +41,6 @@ import dataclasses
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 
@@ -52,7 +51,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from plain12_table import MODES, RESULTS, ensure_data, log  # noqa: E402
+from plain12_table import MODES, RESULTS, ensure_data, log, machine_info  # noqa: E402
+
+from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
 
 
 def timeit(fn, *args, repeats: int = 5) -> dict:
@@ -86,6 +87,7 @@ def main() -> None:
     ap.add_argument("--skip-wholes", action="store_true", help="skip the whole forward / step timings")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
+    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.instance import InstancePoseNet
@@ -114,9 +116,7 @@ def main() -> None:
     params = variables["params"]
     res = {"benchmark": "pipeline_profile", "mode": mode_name,
            "date": datetime.datetime.now().isoformat(timespec="seconds"),
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
-                       "jax": jax.__version__, "loadavg_start": list(os.getloadavg())},
+           "machine": machine_info(),
            "config": {**cfg.to_dict(), "batch": batch_size}, "inference": {}, "whole": {}}
     log(f"pipeline_profile ({mode_name}) on {res['machine']['device']}, batch {batch_size}, "
         f"load {os.getloadavg()[0]:.1f}; capacities {enc.input_capacity} / {enc.level_capacities}")

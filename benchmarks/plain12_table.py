@@ -37,6 +37,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from ssconv_jax.common.host_memory import host_memory_policy, retain_host_memory  # noqa: E402
+
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 NAMES = {"dense": "Dense-Conv", "sp": "SP-Conv", "st": "ST-Conv", "ss": "SS-Conv"}
 ORDER = ("ss", "sp", "st", "dense")  # sparse first (GPU peak memory is cumulative)
@@ -84,10 +86,17 @@ def _step_time(rows) -> float | None:
 
 
 def machine_info() -> dict:
-    """Where a benchmark ran: platform, CPUs, device, jax version and the load at its start."""
+    """Where a benchmark ran: platform, CPUs, device, jax version, the host allocator's policy
+    (``host_memory``: ``ssconv_jax.retain_host_memory``) and the load at its start."""
     return {"platform": platform.platform(), "cpus": os.cpu_count(),
             "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
-            "jax": jax.__version__, "loadavg_start": list(os.getloadavg())}
+            "jax": jax.__version__, **host_memory_info(), "loadavg_start": list(os.getloadavg())}
+
+
+def host_memory_info() -> dict:
+    """How the process's malloc was set: our policy and any GLIBC_TUNABLES / LD_PRELOAD."""
+    return {"host_memory": host_memory_policy(),
+            **{k.lower(): os.environ[k] for k in ("GLIBC_TUNABLES", "LD_PRELOAD") if os.environ.get(k)}}
 
 
 def memory_bytes(fn, *args) -> dict:
@@ -146,6 +155,7 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/ssconv_plain12", help="data and run folders")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     args = ap.parse_args()
+    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.pipelines.instance_run import (

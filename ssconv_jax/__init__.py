@@ -69,6 +69,8 @@ _EXPORTS = {
     "save_checkpoint": "training.checkpoints",
     "load_run_config": "training.run_files",
     "plot_log": "training.run_files",
+    "host_memory_policy": "common.host_memory",
+    "retain_host_memory": "common.host_memory",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -1,0 +1,74 @@
+"""retain_host_memory (ssconv_jax/common/host_memory.py): the settings are process-wide, so each
+case runs in a fresh interpreter, which counts its page faults (``ru_minflt``) over repeated
+calls of a jitted function (the median call) whose 64 MiB output is above glibc's largest mmap threshold."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from ssconv_jax.common import host_memory
+
+pytestmark = pytest.mark.skipif(host_memory._glibc() is None, reason="needs glibc's malloc")
+
+SCRIPT = """
+import resource, sys, warnings
+from ssconv_jax.common.host_memory import host_memory_policy, retain_host_memory
+mode = sys.argv[1]
+if mode == "before":
+    print(retain_host_memory())
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: x[:, None] * jnp.ones((1, 64), x.dtype))  # (262144, 64) float32
+x = jnp.ones((262144,), jnp.float32)
+f(x).block_until_ready()
+if mode == "after":
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        print(retain_host_memory())
+    print("warned" if any("JAX has started" in str(w.message) for w in caught) else "silent")
+pages = []
+for _ in range(11):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    f(x).block_until_ready()
+    pages.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(host_memory_policy(), sorted(pages[2:])[4])  # the median call after two warm-ups
+
+"""
+OUTPUT_PAGES = 262144 * 64 * 4 // 4096
+
+
+def run(mode, **env):
+    full = {k: v for k, v in os.environ.items()
+            if k not in ("GLIBC_TUNABLES", host_memory.SYSTEM_MALLOC_ENV)}
+    full.update(env)
+    res = subprocess.run([sys.executable, "-c", SCRIPT, mode], env=full, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return res.stdout.split()
+
+
+def test_retained_memory_is_not_faulted_in_again_on_every_call():
+    policy, pages = run("none")
+    assert policy == "system"
+    # glibc's default: the output is mmapped and unmapped on every call
+    assert float(pages) > 0.9 * OUTPUT_PAGES, pages
+    applied, policy, pages = run("before")
+    assert applied == "True" and policy == "retained"
+    assert float(pages) < 0.1 * OUTPUT_PAGES, pages
+
+
+def test_opt_out_and_late_call():
+    applied, policy, pages = run("before", **{host_memory.SYSTEM_MALLOC_ENV: "1"})
+    assert applied == "False" and policy == "system"
+    assert float(pages) > 0.9 * OUTPUT_PAGES, pages
+    applied, warned, policy, _ = run("after")  # applied, but XLA's arenas stay as they were
+    assert applied == "True" and warned == "warned" and policy == "retained"
+
+
+def test_not_glibc_changes_nothing(monkeypatch):
+    monkeypatch.setattr(host_memory, "_glibc", lambda: None)
+    monkeypatch.delenv(host_memory.SYSTEM_MALLOC_ENV, raising=False)
+    monkeypatch.setitem(host_memory._STATE, "policy", "system")
+    assert host_memory.retain_host_memory() is False
+    assert host_memory.host_memory_policy() == "system"

@@ -82,9 +82,28 @@ def run_demo_cmd(args: argparse.Namespace) -> int:
     return 0
 
 
+def config_arg(spec, path):
+    """The run config of ``--config PATH``: a run config file (``ssconv-jax config`` prints
+    one), or a run folder's ``config.json``, read as the run config that run was given
+    (``meta.run``; the task must be ``spec``'s)."""
+    from ssconv_jax.common.config import ConfigError, load_mapping
+    from ssconv_jax.training.run_files import parse_run_config
+
+    data = load_mapping(path)
+    if not {"meta", "versions"} <= data.keys():
+        return spec.run_config.from_dict(data)
+    _, meta = parse_run_config(data, path)  # a run folder's config.json
+    if meta.get("task") != spec.name:
+        raise UsageError(f"--config {path}: the config.json of a run of task "
+                         f"{meta.get('task')!r}, not of --task {spec.name}")
+    if not isinstance(meta.get("run"), dict):
+        raise ConfigError(f"{path}: a run folder's config.json without its run config (meta.run)")
+    return spec.run_config.from_dict(meta["run"])
+
+
 def run_train_cmd(args: argparse.Namespace) -> int:
     spec = task_spec(args.task)
-    cfg = spec.run_config.load(args.config) if args.config else spec.run_config()
+    cfg = config_arg(spec, args.config) if args.config else spec.run_config()
     given = {}
     if args.dataset:
         given["dataset"] = args.dataset
@@ -185,7 +204,8 @@ def add_task_parsers(sub) -> None:
                  "--out runs/cat\n")
     add_task(p)
     p.add_argument("--config", help="YAML/JSON run config of the task (`ssconv-jax config` "
-                                    "prints the defaults)")
+                                    "prints the defaults), or a run folder's config.json (the "
+                                    "config that run was given)")
     p.add_argument("--dataset", help="BOP / NOCS dataset root, or DenseFusion's "
                                      "Linemod_preprocessed (overrides the config)")
     p.add_argument("--objects", type=object_ids, metavar="IDS",

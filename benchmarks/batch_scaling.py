@@ -37,8 +37,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from plain12_table import MODES, RESULTS, device_peak, ensure_data, log, machine_info, memory_of  # noqa: E402
 
-from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
-
 NETS = {"quick": ("plain12", "plain24lite", "res24lite"), "full": ("plain12", "plain24", "res24lite")}
 BATCHES = {"quick": (1, 4, 16, 64), "full": tuple(2**k for k in range(10))}
 
@@ -60,7 +58,6 @@ def main() -> None:
     ap.add_argument("--mem-cap", type=float, default=24.0, help="GiB (XLA estimate)")
     ap.add_argument("--work", default="/tmp/ssconv_plain12")
     args = ap.parse_args()
-    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.configs import EncoderConfig, HeadConfig, InstancePoseConfig

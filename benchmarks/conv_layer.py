@@ -27,10 +27,10 @@ Then sweeps (flat batch, default dataflow, 64 channels): time vs number of activ
 time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
 and ``conv_layer.png``.
 
-Like the ``ssconv-jax`` command, the benchmark first makes the process keep its freed host
-memory (``ssconv_jax.retain_host_memory``: XLA:CPU's large buffers are then not faulted in again
-at every call); ``SSCONV_JAX_SYSTEM_MALLOC=1`` times glibc's defaults instead. The JSON's
-``machine.host_memory`` says which.
+``--retain-host-memory`` first makes the process keep its freed host memory
+(``ssconv_jax.retain_host_memory``: XLA:CPU's large buffers are then not faulted in again at
+every call); by default glibc's malloc is left as it is. The JSON's ``machine.host_memory``
+says which.
 
     python3 benchmarks/conv_layer.py --quick     # a few minutes
     python3 benchmarks/conv_layer.py             # full (under ~15 min on 2 cores)
@@ -582,8 +582,11 @@ def main(argv=None):
                         "camera sees) or the whole closed surface")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(RESULTS, "conv_layer.json"))
+    p.add_argument("--retain-host-memory", action="store_true",
+                   help="call ssconv_jax.retain_host_memory() first (benchmarks/README)")
     args = p.parse_args(argv)
-    retain_host_memory()  # as the ssconv-jax command does; SSCONV_JAX_SYSTEM_MALLOC=1: glibc's own
+    if args.retain_host_memory and not retain_host_memory():
+        p.error("--retain-host-memory: not in effect (not glibc, or SSCONV_JAX_SYSTEM_MALLOC set)")
     args.repeats = args.repeats or (3 if args.quick else 5)
     args.sweep_repeats = 2 if args.quick else 3
     t0 = time.time()

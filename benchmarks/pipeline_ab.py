@@ -43,8 +43,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
-
 
 @contextlib.contextmanager
 def old_path():
@@ -79,7 +77,6 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/ssconv_plain12")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
-    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.models.instance import InstancePoseNet
     from ssconv_jax.pipelines.instance_run import load_split

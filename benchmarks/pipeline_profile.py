@@ -53,8 +53,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from plain12_table import MODES, RESULTS, ensure_data, log, machine_info  # noqa: E402
 
-from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
-
 
 def timeit(fn, *args, repeats: int = 5) -> dict:
     """Median seconds of ``fn(*args)`` (a jitted function) after a compiling warm-up."""
@@ -87,7 +85,6 @@ def main() -> None:
     ap.add_argument("--skip-wholes", action="store_true", help="skip the whole forward / step timings")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
-    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.models.instance import InstancePoseNet

@@ -37,7 +37,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from ssconv_jax.common.host_memory import host_memory_policy, retain_host_memory  # noqa: E402
+from ssconv_jax.common.host_memory import host_memory_policy  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 NAMES = {"dense": "Dense-Conv", "sp": "SP-Conv", "st": "ST-Conv", "ss": "SS-Conv"}
@@ -155,7 +155,6 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/ssconv_plain12", help="data and run folders")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     args = ap.parse_args()
-    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.data.batching import collate, make_example
     from ssconv_jax.pipelines.instance_run import (

@@ -45,8 +45,6 @@ import jax  # noqa: E402
 import plain12_table  # noqa: E402
 from plain12_table import RESULTS, _step_time, ensure_data, log, machine_info, recorded_path  # noqa: E402
 
-from ssconv_jax.common.host_memory import retain_host_memory  # noqa: E402
-
 NAMES = {"ss": "SS-Conv", "sp": "SP-Conv", "st": "ST-Conv", "dense": "Dense-Conv"}
 HEADS = {"equivariant": "equivariant", "mlp": "MLP"}  # one stage
 # two stages: "stage-1 head+stage-2 head", Feature-Steering between them (SS-Conv only)
@@ -140,7 +138,6 @@ def main() -> None:
                     help="keep the rows of other backbone/head pairs from the existing result "
                          "file (same mode and tag; each row records its own date and load)")
     args = ap.parse_args()
-    retain_host_memory()  # as the ssconv-jax command does (benchmarks/README: the host allocator)
 
     from ssconv_jax.pipelines.instance_run import evaluate_instance, load_split, train_instance
     from ssconv_jax.training.run_files import read_log

@@ -185,8 +185,6 @@ import numpy as np
 
 import ssconv_jax as sj
 
-sj.retain_host_memory()  # before the first JAX computation: big buffers stay mapped (README)
-
 
 def shell(grid, radius, thickness=0.75):
     \"\"\"Voxels (N, 3) of a sphere shell: the sparsity of an object's surface.\"\"\"

@@ -28,11 +28,10 @@ from ssconv_jax.cli.score import add_score_parser
 from ssconv_jax.cli.selftest import add_selftest_parser
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
-from ssconv_jax.common.host_memory import retain_host_memory
 from ssconv_jax.common.versions import package_version
 
 __all__ = ["NO_CACHE_ENV", "ParseError", "build_parser", "compilation_cache_dir", "main",
-           "use_compilation_cache", "use_retained_host_memory", "version_text"]
+           "use_compilation_cache", "version_text"]
 
 PROG = "ssconv-jax"
 
@@ -123,15 +122,6 @@ def use_compilation_cache() -> None:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = compilation_cache_dir()
 
 
-def use_retained_host_memory() -> None:
-    """Keep freed host memory for reuse (``common.host_memory.retain_host_memory``: XLA:CPU's
-    large buffers are then not page-faulted in again on every call), unless
-    ``SSCONV_JAX_SYSTEM_MALLOC`` is set or jax is imported already (in-process use: the
-    process is the caller's, and its allocator is theirs to set)."""
-    if "jax" not in sys.modules:
-        retain_host_memory()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run ``ssconv-jax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
 
@@ -141,7 +131,6 @@ def main(argv: list[str] | None = None) -> int:
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     use_compilation_cache()  # before parsing: checking --task imports the pipelines (and jax)
-    use_retained_host_memory()
     debug = "--debug" in argv  # until parsing has succeeded
     prog = PROG
     try:

@@ -11,11 +11,17 @@ output; its plain matmul took several times the flat batch's 27 MB one, which st
 
 :func:`retain_host_memory` asks malloc (``mallopt``) to serve every block from the main heap
 (no chunk ``mmap``, one arena for the threads that start later) and to keep what is freed (trim
-threshold 2 GiB), so later calls reuse memory that is already mapped. The cost: the process
-keeps its peak heap (up to 2 GiB more than it uses) instead of returning it, and new threads
-share one malloc lock. It is process-wide and one-way, so the library never does it on import;
-the ``ssconv-jax`` command and the benchmarks call it before JAX starts, notebooks and scripts
-in their first lines. The same settings without code, for any process:
+threshold 2 GiB), so later calls reuse memory that is already mapped.
+
+It is an opt-in for work dominated by a few large buffers (sparse convolutions of large or
+stacked batches), not a default: all threads then share one malloc lock and one heap, and a
+process that compiled a large program in it (the pose networks' training step, with an empty
+compilation cache) then trained at 0.63x the speed (with the compiled program cached, at 1.2x:
+the compiler's leftovers in the one heap are the likely cause, not measured further). The
+process also keeps its peak heap
+(up to 2 GiB more than it uses). It is process-wide and one-way, so the library never does it
+on import; call it in the first lines of a script or notebook, before the first JAX
+computation. The same settings without code, for any process:
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.arena_max=1:glibc.malloc.trim_threshold=2147483647``.
 """
 

@@ -16,12 +16,10 @@ threshold 2 GiB), so later calls reuse memory that is already mapped.
 It is an opt-in for work dominated by a few large buffers (sparse convolutions of large or
 stacked batches), not a default: all threads then share one malloc lock and one heap, and a
 process that compiled a large program in it (the pose networks' training step, with an empty
-compilation cache) then trained at 0.63x the speed (with the compiled program cached, at 1.2x:
-the compiler's leftovers in the one heap are the likely cause, not measured further). The
-process also keeps its peak heap
-(up to 2 GiB more than it uses). It is process-wide and one-way, so the library never does it
-on import; call it in the first lines of a script or notebook, before the first JAX
-computation. The same settings without code, for any process:
+compilation cache) trained markedly slower afterwards (README, Benchmarks). The process also
+keeps its peak heap (up to 2 GiB more than it uses). It is process-wide and one-way, so the
+library never does it on import; call it in the first lines of a script or notebook, before
+the first JAX computation. The same settings without code, for any process:
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.arena_max=1:glibc.malloc.trim_threshold=2147483647``.
 """
 

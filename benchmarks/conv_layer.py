@@ -54,7 +54,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import trimesh  # noqa: E402
-from plain12_table import host_memory_info  # noqa: E402
+from plain12_table import host_memory_info, recorded_path  # noqa: E402
 from trimesh.transformations import random_rotation_matrix, rotation_matrix  # noqa: E402
 
 import ssconv_jax as ss  # noqa: E402
@@ -591,11 +591,7 @@ def main(argv=None):
     args.sweep_repeats = 2 if args.quick else 3
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
-    # the output path relative to the repository (its name only if elsewhere): no machine paths
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = os.path.abspath(args.out)
-    out_rel = os.path.relpath(out, root) if out.startswith(root + os.sep) else os.path.basename(out)
-    res = {"config": {**vars(args), "out": out_rel},
+    res = {"config": {**vars(args), "out": recorded_path(args.out)},  # no machine paths
            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                        "processor": platform.processor(), "python": platform.python_version(),
                        "jax": jax.__version__, "jax_backend": jax.default_backend(),

@@ -27,10 +27,10 @@ Then sweeps (flat batch, default dataflow, 64 channels): time vs number of activ
 time vs grid size at a fixed set of objects. Results go to ``benchmarks/results/conv_layer.json``
 and ``conv_layer.png``.
 
-``--retain-host-memory`` first makes the process keep its freed host memory
-(``ssconv_jax.retain_host_memory``: XLA:CPU's large buffers are then not faulted in again at
-every call); by default glibc's malloc is left as it is. The JSON's ``machine.host_memory``
-says which.
+Like the ``ssconv-jax`` command, the script restarts itself with transparent huge pages for
+XLA:CPU's large buffers (``ssconv_jax.restart_with_hugepages``; ``SSCONV_JAX_SYSTEM_MALLOC=1``:
+glibc's defaults). ``--retain-host-memory`` also makes the process keep its freed host memory
+(``ssconv_jax.retain_host_memory``). The JSON's ``machine.host_memory`` says which.
 
     python3 benchmarks/conv_layer.py --quick     # a few minutes
     python3 benchmarks/conv_layer.py             # full (under ~15 min on 2 cores)
@@ -50,6 +50,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+if __name__ == "__main__":  # before jax starts: benchmarks/README.md, "The host allocator"
+    from ssconv_jax.common.host_memory import restart_with_hugepages
+
+    restart_with_hugepages()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

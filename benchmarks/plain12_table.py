@@ -33,6 +33,10 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+if __name__ == "__main__":  # before jax starts: benchmarks/README.md, "The host allocator"
+    from ssconv_jax.common.host_memory import restart_with_hugepages
+
+    restart_with_hugepages()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -87,7 +91,7 @@ def _step_time(rows) -> float | None:
 
 def machine_info() -> dict:
     """Where a benchmark ran: platform, CPUs, device, jax version, the host allocator's policy
-    (``host_memory``: ``ssconv_jax.retain_host_memory``) and the load at its start."""
+    (``host_memory``: ``ssconv_jax.host_memory_policy``) and the load at its start."""
     return {"platform": platform.platform(), "cpus": os.cpu_count(),
             "device": jax.devices()[0].device_kind, "backend": jax.devices()[0].platform,
             "jax": jax.__version__, **host_memory_info(), "loadavg_start": list(os.getloadavg())}

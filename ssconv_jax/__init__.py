@@ -70,6 +70,7 @@ _EXPORTS = {
     "load_run_config": "training.run_files",
     "plot_log": "training.run_files",
     "host_memory_policy": "common.host_memory",
+    "restart_with_hugepages": "common.host_memory",
     "retain_host_memory": "common.host_memory",
 }
 

@@ -28,10 +28,11 @@ from ssconv_jax.cli.score import add_score_parser
 from ssconv_jax.cli.selftest import add_selftest_parser
 from ssconv_jax.cli.synth import add_synth_parser
 from ssconv_jax.cli.tasks import add_task_parsers
+from ssconv_jax.common.host_memory import restart_with_hugepages
 from ssconv_jax.common.versions import package_version
 
-__all__ = ["NO_CACHE_ENV", "ParseError", "build_parser", "compilation_cache_dir", "main",
-           "use_compilation_cache", "version_text"]
+__all__ = ["NO_CACHE_ENV", "ParseError", "build_parser", "compilation_cache_dir", "console_main",
+           "main", "use_compilation_cache", "version_text"]
 
 PROG = "ssconv-jax"
 
@@ -160,5 +161,14 @@ def _message(exc: BaseException, prog: str, code: int) -> str:
     return f"{prog}: error: {one_line(exc)}"
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The installed ``ssconv-jax`` script: :func:`main` on ``sys.argv``, in a process started
+    with transparent huge pages for XLA's large buffers
+    (``common.host_memory.restart_with_hugepages``: re-executes once, before jax is imported;
+    ``SSCONV_JAX_SYSTEM_MALLOC=1`` keeps glibc's defaults)."""
+    restart_with_hugepages()
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    console_main()

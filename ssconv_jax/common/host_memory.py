@@ -1,4 +1,5 @@
-"""Keep freed host memory in the process for reuse (glibc's malloc on Linux).
+"""Host memory for XLA:CPU's large buffers (glibc's malloc on Linux): fault it in by huge pages
+(:func:`restart_with_hugepages`), or keep it for reuse (:func:`retain_host_memory`).
 
 Why: XLA:CPU allocates every output and temporary buffer of a call afresh with ``malloc`` and
 frees it when the call (or its result) is done. glibc serves blocks above its mmap threshold
@@ -21,6 +22,15 @@ keeps its peak heap (up to 2 GiB more than it uses). It is process-wide and one-
 library never does it on import; call it in the first lines of a script or notebook, before
 the first JAX computation. The same settings without code, for any process:
 ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.arena_max=1:glibc.malloc.trim_threshold=2147483647``.
+
+Transparent huge pages instead (the default of the ``ssconv-jax`` command and the benchmark
+scripts): with the kernel's THP mode "madvise" (the usual default), glibc >= 2.35 asks for huge
+pages on the memory it maps when started with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``. The
+large blocks still come and go with every call, but are faulted in 2 MiB at a time instead of
+4 KiB, and the arenas and locks stay as they are.
+It is a start-up setting, so :func:`restart_with_hugepages` re-executes an entry point with it
+(a library must not restart its host process: in a notebook, start Jupyter with the variable
+set). ``SSCONV_JAX_SYSTEM_MALLOC=1`` turns both off.
 """
 
 from __future__ import annotations
@@ -30,9 +40,11 @@ import os
 import sys
 import warnings
 
-__all__ = ["SYSTEM_MALLOC_ENV", "host_memory_policy", "retain_host_memory"]
+__all__ = ["HUGEPAGE_TUNABLE", "SYSTEM_MALLOC_ENV", "host_memory_policy", "hugepages_requested",
+           "restart_with_hugepages", "retain_host_memory", "thp_mode"]
 
-#: ``SSCONV_JAX_SYSTEM_MALLOC=1`` makes :func:`retain_host_memory` leave malloc alone
+#: ``SSCONV_JAX_SYSTEM_MALLOC=1`` makes :func:`retain_host_memory` and
+#: :func:`restart_with_hugepages` leave malloc alone
 SYSTEM_MALLOC_ENV = "SSCONV_JAX_SYSTEM_MALLOC"
 
 # glibc's mallopt parameters (malloc.h)
@@ -46,6 +58,13 @@ SETTINGS = ((_M_MMAP_MAX, 0), (_M_ARENA_MAX, 1), (_M_TRIM_THRESHOLD, TRIM_THRESH
 
 _STATE = {"policy": "system"}
 
+#: The glibc tunable (glibc >= 2.35) that makes malloc madvise its mapped memory for huge pages
+HUGEPAGE_TUNABLE = "glibc.malloc.hugetlb=1"
+HUGEPAGE_MIN_GLIBC = (2, 35)
+#: Where the kernel says its transparent-huge-page mode: "always [madvise] never"
+THP_ENABLED = "/sys/kernel/mm/transparent_hugepage/enabled"
+_RESTARTED = "SSCONV_JAX_HUGEPAGES_RESTARTED"
+
 
 def _glibc():
     """The C library if it is glibc (has ``mallopt`` and ``gnu_get_libc_version``), else None."""
@@ -57,6 +76,63 @@ def _glibc():
         return libc if hasattr(libc, "mallopt") else None
     except (OSError, AttributeError):
         return None
+
+
+def _glibc_version(libc) -> tuple[int, int]:
+    libc.gnu_get_libc_version.restype = ctypes.c_char_p
+    major, minor = libc.gnu_get_libc_version().decode().split(".")[:2]
+    return int(major), int(minor)
+
+
+def _opted_out() -> bool:
+    return os.environ.get(SYSTEM_MALLOC_ENV, "") not in ("", "0")
+
+
+def thp_mode(path: str = THP_ENABLED) -> str | None:
+    """The kernel's transparent-huge-page mode ("always", "madvise" or "never"; the bracketed
+    word of ``path``), None where it cannot be read (not Linux, no THP)."""
+    try:
+        with open(path) as f:
+            words = f.read().split()
+    except OSError:
+        return None
+    return next((w[1:-1] for w in words if w.startswith("[") and w.endswith("]")), None)
+
+
+def hugepages_requested(tunables: str | None = None) -> bool:
+    """Whether ``tunables`` (default: this process's ``GLIBC_TUNABLES``, which glibc read when it
+    started unless changed since) set ``glibc.malloc.hugetlb`` to 1 (the last setting counts, as
+    in glibc)."""
+    tunables = os.environ.get("GLIBC_TUNABLES", "") if tunables is None else tunables
+    values = [kv.split("=", 1)[1] for kv in tunables.split(":")
+              if kv.startswith("glibc.malloc.hugetlb=")]
+    return bool(values) and values[-1] == "1"
+
+
+def restart_with_hugepages() -> None:
+    """Re-execute this process with ``GLIBC_TUNABLES`` extended by :data:`HUGEPAGE_TUNABLE`
+    (module docstring), the same interpreter and command line (``sys.orig_argv``); returns
+    without doing anything where that does not apply: the setting is there already (the
+    restarted process), ``SSCONV_JAX_SYSTEM_MALLOC`` is set, the C library is not glibc >= 2.35,
+    the kernel's THP mode is not "madvise" ("always" gives large blocks huge pages anyway,
+    "never" none), or jax is imported already (a process that may have computed something is
+    not restarted).
+
+    For the first lines of an entry point (the ``ssconv-jax`` command, a benchmark script),
+    before anything reads stdin or starts a thread: never for a library import.
+    """
+    if _opted_out() or hugepages_requested() or "jax" in sys.modules or os.environ.get(_RESTARTED):
+        return
+    libc = _glibc()
+    if libc is None or _glibc_version(libc) < HUGEPAGE_MIN_GLIBC or thp_mode() != "madvise":
+        return
+    old = os.environ.get("GLIBC_TUNABLES", "")
+    env = dict(os.environ, GLIBC_TUNABLES=f"{old}:{HUGEPAGE_TUNABLE}" if old else HUGEPAGE_TUNABLE,
+               **{_RESTARTED: "1"})  # once, even if something drops the tunable on the way
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # argv[0] = the interpreter's path, so that the new process finds the same environment
+    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
 
 
 def _jax_started() -> bool:
@@ -80,7 +156,7 @@ def retain_host_memory() -> bool:
     library is not glibc or ``SSCONV_JAX_SYSTEM_MALLOC`` is set (to anything but "" or "0").
     Calling it again does nothing more.
     """
-    if os.environ.get(SYSTEM_MALLOC_ENV, "") not in ("", "0"):
+    if _opted_out():
         return False
     if _STATE["policy"] == "retained":
         return True
@@ -100,5 +176,8 @@ def retain_host_memory() -> bool:
 
 def host_memory_policy() -> str:
     """"retained" once :func:`retain_host_memory` has taken effect in this process, else
-    "system" (for benchmark records)."""
-    return _STATE["policy"]
+    "hugepages" if it started with :data:`HUGEPAGE_TUNABLE` (see :func:`hugepages_requested`),
+    else "system" (for benchmark records)."""
+    if _STATE["policy"] == "retained":
+        return "retained"
+    return "hugepages" if hugepages_requested() else "system"

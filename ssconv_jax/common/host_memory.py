@@ -40,8 +40,8 @@ import os
 import sys
 import warnings
 
-__all__ = ["HUGEPAGE_TUNABLE", "SYSTEM_MALLOC_ENV", "host_memory_policy", "hugepages_requested",
-           "restart_with_hugepages", "retain_host_memory", "thp_mode"]
+__all__ = ["HUGEPAGE_TUNABLE", "SYSTEM_MALLOC_ENV", "host_memory_policy", "hugepages_available",
+           "hugepages_requested", "restart_with_hugepages", "retain_host_memory", "thp_mode"]
 
 #: ``SSCONV_JAX_SYSTEM_MALLOC=1`` makes :func:`retain_host_memory` and
 #: :func:`restart_with_hugepages` leave malloc alone
@@ -109,22 +109,26 @@ def hugepages_requested(tunables: str | None = None) -> bool:
     return bool(values) and values[-1] == "1"
 
 
+def hugepages_available() -> bool:
+    """Whether :data:`HUGEPAGE_TUNABLE` would change anything here: glibc >= 2.35 and the
+    kernel's THP mode "madvise" ("always" gives large blocks huge pages anyway, "never" none)."""
+    libc = _glibc()
+    return libc is not None and _glibc_version(libc) >= HUGEPAGE_MIN_GLIBC and thp_mode() == "madvise"
+
+
 def restart_with_hugepages() -> None:
     """Re-execute this process with ``GLIBC_TUNABLES`` extended by :data:`HUGEPAGE_TUNABLE`
     (module docstring), the same interpreter and command line (``sys.orig_argv``); returns
     without doing anything where that does not apply: the setting is there already (the
-    restarted process), ``SSCONV_JAX_SYSTEM_MALLOC`` is set, the C library is not glibc >= 2.35,
-    the kernel's THP mode is not "madvise" ("always" gives large blocks huge pages anyway,
-    "never" none), or jax is imported already (a process that may have computed something is
-    not restarted).
+    restarted process), ``SSCONV_JAX_SYSTEM_MALLOC`` is set, it would change nothing
+    (:func:`hugepages_available`), or jax is imported already (a process that may have computed
+    something is not restarted).
 
     For the first lines of an entry point (the ``ssconv-jax`` command, a benchmark script),
     before anything reads stdin or starts a thread: never for a library import.
     """
-    if _opted_out() or hugepages_requested() or "jax" in sys.modules or os.environ.get(_RESTARTED):
-        return
-    libc = _glibc()
-    if libc is None or _glibc_version(libc) < HUGEPAGE_MIN_GLIBC or thp_mode() != "madvise":
+    if (_opted_out() or hugepages_requested() or "jax" in sys.modules
+            or os.environ.get(_RESTARTED) or not hugepages_available()):
         return
     old = os.environ.get("GLIBC_TUNABLES", "")
     env = dict(os.environ, GLIBC_TUNABLES=f"{old}:{HUGEPAGE_TUNABLE}" if old else HUGEPAGE_TUNABLE,

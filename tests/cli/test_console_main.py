@@ -5,13 +5,12 @@ asked to."""
 import os
 import subprocess
 import sys
-import tomllib
+from importlib.metadata import entry_points
 
 import pytest
 
 from ssconv_jax.common import host_memory
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # prints, at exit, the tunables of the process that ran the command
 CODE = ("import atexit, os; atexit.register(lambda: print('tunables', repr(os.environ.get("
         "'GLIBC_TUNABLES', '')))); from ssconv_jax.cli import console_main; console_main()")
@@ -27,14 +26,11 @@ def run(**env):
 
 
 def test_the_installed_script_is_console_main():
-    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
-        scripts = tomllib.load(f)["project"]["scripts"]
-    assert scripts["ssconv-jax"] == "ssconv_jax.cli:console_main"
+    (script,) = entry_points(group="console_scripts", name="ssconv-jax")
+    assert script.value == "ssconv_jax.cli:console_main"
 
 
-@pytest.mark.skipif(host_memory.thp_mode() != "madvise" or host_memory._glibc() is None
-                    or host_memory._glibc_version(host_memory._glibc())
-                    < host_memory.HUGEPAGE_MIN_GLIBC,
+@pytest.mark.skipif(not host_memory.hugepages_available(),
                     reason="needs glibc >= 2.35 and THP mode madvise")
 def test_console_main_restarts_once_with_hugepages():
     code, out = run()

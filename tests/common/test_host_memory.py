@@ -70,11 +70,8 @@ def test_opt_out_and_late_call():
     assert applied == "True" and warned == "warned" and policy == "retained"
 
 
-HUGEPAGES_APPLY = (host_memory.thp_mode() == "madvise"
-                   and host_memory._glibc_version(host_memory._glibc()) >= host_memory.HUGEPAGE_MIN_GLIBC)
-
-
-@pytest.mark.skipif(not HUGEPAGES_APPLY, reason="needs THP mode madvise and glibc >= 2.35")
+@pytest.mark.skipif(not host_memory.hugepages_available(),
+                    reason="needs THP mode madvise and glibc >= 2.35")
 def test_restart_with_hugepages_faults_large_buffers_in_by_huge_pages():
     count, policy, pages = run("restart", GLIBC_TUNABLES="glibc.malloc.perturb=0")
     assert count == "1" and policy == "hugepages"  # restarted once, the tunables kept
@@ -95,13 +92,24 @@ def test_restart_with_hugepages_leaves_a_started_process_alone(monkeypatch):
 
     monkeypatch.setattr(host_memory.os, "execve", no_exec)
     monkeypatch.delenv(host_memory.SYSTEM_MALLOC_ENV, raising=False)
-    host_memory.restart_with_hugepages()
-    monkeypatch.delitem(sys.modules, "jax")
-    monkeypatch.setattr(host_memory, "thp_mode", lambda: "always")
+    monkeypatch.delenv(host_memory._RESTARTED, raising=False)
+    monkeypatch.setattr(host_memory, "hugepages_available", lambda: True)
     monkeypatch.setattr(host_memory, "hugepages_requested", lambda: False)
-    host_memory.restart_with_hugepages()  # THP "always": large blocks get huge pages anyway
+    host_memory.restart_with_hugepages()  # jax is imported
+    monkeypatch.delitem(sys.modules, "jax")
+    monkeypatch.setattr(host_memory, "hugepages_requested", lambda: True)
+    host_memory.restart_with_hugepages()  # the setting is there already
+    monkeypatch.setattr(host_memory, "hugepages_requested", lambda: False)
+    monkeypatch.setattr(host_memory, "hugepages_available", lambda: False)
+    host_memory.restart_with_hugepages()  # it would change nothing
+
+
+def test_hugepages_available_needs_glibc_and_thp_madvise(monkeypatch):
+    monkeypatch.setattr(host_memory, "thp_mode", lambda: "always")
+    assert not host_memory.hugepages_available()  # large blocks get huge pages anyway
+    monkeypatch.setattr(host_memory, "thp_mode", lambda: "madvise")
     monkeypatch.setattr(host_memory, "_glibc", lambda: None)
-    host_memory.restart_with_hugepages()
+    assert not host_memory.hugepages_available()
 
 
 def test_hugepages_requested_and_thp_mode(tmp_path):

@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-if __name__ == "__main__":  # before jax starts: benchmarks/README.md, "The host allocator"
+if __name__ == "__main__":  # before jax starts: benchmarks/README.md, "Huge pages"
     from ssconv_jax.common.host_memory import restart_with_hugepages
 
     restart_with_hugepages()

@@ -8,8 +8,9 @@ Dataflows (same result; pick with ``dataflow=``):
   size follows the list length and channels, ``pair_conv.chunk_rows``; a stacked batch is
   folded into the rows, and a rulebook built folded (``Rulebook.folded``) already holds one
   list per offset over the folded rows). Submanifold rulebooks do the centre offset as a plain
-  matmul (no gather, no scatter) and list only the offsets before it, each list read a second
-  time swapped for its mirror offset (``Rulebook``).
+  matmul (no gather, no scatter; folded ones as a list of their sites, ``Rulebook.rows``, which
+  skips the padding rows) and list only the offsets before it, each list read a second time
+  swapped for its mirror offset (``Rulebook``).
 - ``"segment_sum"``: all offsets gathered at once, one batched GEMM, one ``segment_sum``.
 - ``"table"``: gather the dense (cap_out, W) neighbour table into (cap_out, W * C_in) and do a
   single GEMM against the reshaped kernel (no scatter; wasteful where neighbours are sparse).
@@ -147,7 +148,8 @@ def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
     counts = jnp.sum(rulebook.counts.reshape(B, -1), axis=0)
     if dataflow == "gather_scatter":  # masks its output itself
         out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
-                        chunk=chunk, out_mask=rulebook.out_mask.reshape(B * n_in))
+                        chunk=chunk, out_mask=rulebook.out_mask.reshape(B * n_in),
+                        centre_rows=rulebook.rows.reshape(B * n_in))
         return out.reshape(*batch, n_in, -1)
     if dataflow == "segment_sum":
         out = _segment_sum(rows, rulebook, kernel, B * n_in, (rulebook.num_offsets, B * P))

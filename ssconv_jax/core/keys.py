@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["EMPTY_KEY", "decode_keys", "encode_keys", "prefix_count", "unique_sorted_keys"]
+__all__ = ["EMPTY_KEY", "decode_keys", "encode_keys", "in_grid", "prefix_count",
+           "unique_sorted_keys"]
 
 EMPTY_KEY = int(np.iinfo(np.int32).max)  # key of padding rows: sorts last, matches nothing
 
@@ -21,6 +22,19 @@ def encode_keys(coords, valid, shape):
     X, Y, Z = shape
     key = (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2]
     return jnp.where(valid, key, EMPTY_KEY).astype(jnp.int32)
+
+
+def in_grid(coords, shape):
+    """Whether ``coords`` (..., 3) int lie on the grid ``shape`` (...,) bool, one comparison
+    per axis: XLA:CPU fuses these into the op that reads them (a neighbour lookup's gather),
+    where ``jnp.all`` over the last axis is a reduction of its own (the folded rulebook's
+    lookup took twice as long with it; benchmarks/README.md)."""
+    ok = None
+    for axis, size in enumerate(shape):
+        x = coords[..., axis]
+        ok_axis = (x >= 0) & (x < size)
+        ok = ok_axis if ok is None else ok & ok_axis
+    return ok
 
 
 def decode_keys(keys, shape):

@@ -24,8 +24,8 @@ rows; kernel gradient: gathered inputs^T @ gathered cotangent, summed over chunk
 A stacked batch (B, rows, C) is folded into the rows (sample b's rows start at b * rows) and its
 per-sample lists are merged per offset, so one loop covers the batch instead of a vmapped one
 whose data-dependent loops would run to the largest sample with masked updates. (A rulebook
-built folded, ``rulebook.Rulebook.folded``, holds the merged lists already: ``conv.py`` passes
-them to :func:`pair_conv` directly.)
+built folded, ``rulebook.Rulebook.folded``, holds the merged lists already, and its sites as
+the centre's list, ``Rulebook.rows``: ``conv.py`` passes them to :func:`pair_conv` directly.)
 """
 
 from __future__ import annotations
@@ -158,10 +158,30 @@ def _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in, cap_out, chun
     return q, offsets, ks, jnp.concatenate([n_chunks, n_chunks[::-1]]), pick
 
 
-def _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out, chunk):
+def _centre_chunks(rows, counts, kernel, chunk, none):
+    """A submanifold centre's list of rows ``rows`` (n,) (padding: ``none``, past the last row)
+    as (chunk size, padded rows (1, n'), chunks to visit (dynamic), the centre's kernel slice)."""
+    centre = kernel.shape[0] // 2
+    ri, q, n = _chunks(rows[None], counts[centre][None], none, chunk)
+    return q, ri, n[0], kernel[centre]
+
+
+def _forward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows, submanifold,
+             cap_out, chunk):
     q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold,
                                              features.shape[0], cap_out, chunk)
-    if submanifold:
+    if submanifold and centre_rows is not None:
+        # the centre over its listed rows only (the sites): the other rows stay zero
+        qc, ri, n_c, k_c = _centre_chunks(centre_rows, counts, kernel, chunk, cap_out)
+
+        def centre_body(j, acc):
+            r = jax.lax.dynamic_slice(ri, (0, j * qc), (1, qc))[0]
+            y = features.at[r].get(mode="clip") @ k_c
+            return acc.at[r].set(y, mode="drop", indices_are_sorted=True)
+
+        out = jax.lax.fori_loop(0, n_c, centre_body,
+                                jnp.zeros((cap_out, kernel.shape[-1]), features.dtype))
+    elif submanifold:
         # masked here, where the loop's accumulator starts, rather than on the loop's result:
         # the result is then the output buffer, not a second (cap_out, C_out) one
         out = features @ kernel[kernel.shape[0] // 2]
@@ -189,12 +209,26 @@ def _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, c
     return out
 
 
-def _backward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, g, chunk):
+def _backward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows, submanifold, g,
+              chunk):
     n_in, cap_out = features.shape[0], g.shape[0]
     q, offsets, ks, trips, pick = _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in,
                                              cap_out, chunk)
     d_kernel = jnp.zeros_like(kernel)
-    if submanifold:
+    if submanifold and centre_rows is not None:
+        qc, ri, n_c, k_c = _centre_chunks(centre_rows, counts, kernel, chunk, cap_out)
+
+        def centre_body(j, carry):
+            d_f, d_k = carry
+            r = jax.lax.dynamic_slice(ri, (0, j * qc), (1, qc))[0]
+            g_ = gather_rows(g, r)
+            d_f = d_f.at[r].set(g_ @ k_c.T, mode="drop", indices_are_sorted=True)
+            return d_f, d_k + gather_rows(features, r).T @ g_
+
+        d_feat, d_c = jax.lax.fori_loop(0, n_c, centre_body,
+                                        (jnp.zeros_like(features), jnp.zeros_like(k_c)))
+        d_kernel = d_kernel.at[kernel.shape[0] // 2].set(d_c)
+    elif submanifold:
         centre = kernel.shape[0] // 2
         # the forward's mask (the pairs read valid output rows only)
         g_c = g if out_mask is None else jnp.where(out_mask[:, None], g, 0)
@@ -221,31 +255,33 @@ def _backward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, 
     return d_feat, d_kernel.at[jnp.asarray(offsets)].set(d_ks)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7, 8))
-def _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out, chunk):
-    return _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
-                    chunk)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9))
+def _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows, submanifold,
+               cap_out, chunk):
+    return _forward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows,
+                    submanifold, cap_out, chunk)
 
 
-def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
-                   chunk):
-    out = _forward(features, kernel, in_idx, out_idx, counts, out_mask, submanifold, cap_out,
-                   chunk)
-    return out, (features, kernel, in_idx, out_idx, counts, out_mask)
+def _pair_conv_fwd(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows,
+                   submanifold, cap_out, chunk):
+    out = _forward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows,
+                   submanifold, cap_out, chunk)
+    return out, (features, kernel, in_idx, out_idx, counts, out_mask, centre_rows)
 
 
 def _pair_conv_bwd(submanifold, cap_out, chunk, res, g):
-    features, kernel, in_idx, out_idx, counts, out_mask = res
+    features, kernel, in_idx, out_idx, counts, out_mask, centre_rows = res
     d_feat, d_kernel = _backward(features, kernel, in_idx, out_idx, counts, out_mask,
-                                 submanifold, g, chunk)
-    return d_feat, d_kernel, None, None, None, None  # integer lists, bool mask: no cotangent
+                                 centre_rows, submanifold, g, chunk)
+    # integer lists and rows, bool mask: no cotangent
+    return d_feat, d_kernel, None, None, None, None, None
 
 
 _pair_conv.defvjp(_pair_conv_fwd, _pair_conv_bwd)
 
 
 def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, cap_out: int,
-              chunk: int | str | None = None, out_mask=None):
+              chunk: int | str | None = None, out_mask=None, centre_rows=None):
     """out (cap_out, C_out) = sum over offsets o and valid pairs (i, p) of features[i] @ kernel[o]
     scattered to row p.
 
@@ -259,6 +295,11 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
     the output sites; the centre's matmul is zeroed on the other rows, which no pair reaches,
     so they come out as zeros (without it, a non-site row holds its centre product; other
     rulebooks' non-site rows are zero either way, since only output sites have pairs).
+    ``centre_rows`` (n,) int32 (optional, submanifold; replaces ``out_mask``): the output
+    sites ascending, then padding (>= cap_out), ``counts[W // 2]`` of them valid (a folded
+    rulebook's ``rows``): the centre is then done for these rows only, in chunks like the
+    other offsets (gather, GEMM, scatter into zeros), instead of a matmul over all rows; the
+    other rows are zero. Worth it where most rows are padding (a stacked batch).
     ``chunk``: pairs per loop iteration, or a policy of :data:`CHUNKINGS` (None: the one of
     :func:`chunking`, "auto" by default); any choice gives the same result to float rounding.
     """
@@ -275,8 +316,8 @@ def pair_conv(features, kernel, in_idx, out_idx, counts, *, submanifold: bool, c
         chunk = chunk_rows(in_idx.shape[-1], kernel.shape[-2], kernel.shape[-1])
     elif isinstance(chunk, str):
         raise ValueError(f"chunk: unknown policy {chunk!r}; choose one of {CHUNKINGS} or an int")
-    return _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, bool(submanifold),
-                      int(cap_out), chunk)
+    return _pair_conv(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows,
+                      bool(submanifold), int(cap_out), chunk)
 
 
 def pair_conv_batched(features, kernel, in_idx, out_idx, counts, *, submanifold: bool,

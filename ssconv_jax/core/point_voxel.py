@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.checks import as_irreps
-from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys
+from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, in_grid
 from ssconv_jax.core.rulebook import dense_row_lookup, uses_dense_lookup
 from ssconv_jax.core.sparse import SparseTensor
 
@@ -99,7 +99,7 @@ def voxelize(points, features, valid, voxel_size: float, spatial_shape=(64, 64, 
         center = jnp.sum(points * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
     origin = center - 0.5 * jnp.asarray(shape, points.dtype) * voxel_size
     idx = jnp.floor((points - origin) / voxel_size).astype(jnp.int32)
-    inside = jnp.all((idx >= 0) & (idx < jnp.asarray(shape)), axis=-1)
+    inside = in_grid(idx, shape)
     ok = usable & inside
     keys = encode_keys(idx, ok, shape)  # the rulebooks' int32 keys
     order = jnp.argsort(keys)
@@ -141,7 +141,7 @@ def _lookup_sorted(keys, coords, shape):
     """:func:`lookup_sites` by sorting the keys and searching the queries."""
     order = jnp.argsort(keys).astype(jnp.int32)
     sk = keys[order]
-    inside = jnp.all((coords >= 0) & (coords < jnp.asarray(shape)), axis=-1)
+    inside = in_grid(coords, shape)
     q = encode_keys(coords, inside, shape)
     pos = jnp.minimum(jnp.searchsorted(sk, q), sk.shape[0] - 1)
     hit = (sk[pos] == q) & inside

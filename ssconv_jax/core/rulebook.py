@@ -33,7 +33,8 @@ reads it), then a loop visits only the valid rows (in chunks of ROW_CHUNK, up to
 measured number) to compact ONE pair list per offset over the folded rows (length
 B * pair_capacity) instead of one per sample: the padding rows of a stacked batch (on object
 surfaces more than half of B * N) cost no compaction, and the conv runs on the lists as built,
-with no merge (``Rulebook.folded``).
+with no merge (``Rulebook.folded``). The valid rows themselves are kept as the centre's list
+(``Rulebook.rows``), so the conv's centre skips the padding rows too.
 Smaller batches (the pose networks' levels) keep the vectorised build, whose compaction counts
 with :func:`keys.prefix_count` and scatters 1-D (~2x faster than before). The previous build
 (every sample vmapped, the original compaction) is kept as ``build_policy("vmapped")``.
@@ -50,7 +51,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.checks import raise_if_overflow
-from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, prefix_count, unique_sorted_keys
+from ssconv_jax.core.keys import (EMPTY_KEY, decode_keys, encode_keys, in_grid, prefix_count,
+                                  unique_sorted_keys)
 from ssconv_jax.core.sparse import SparseTensor
 
 __all__ = [
@@ -124,7 +126,10 @@ class Rulebook:
     per sample): ``in_idx`` / ``out_idx`` hold, viewed as (L, B * P) (a reshape), one list per
     offset over the folded rows (sample b's row i is b * N + i; padding B * N) with the whole
     batch's valid pairs first; only its reshape to (B, L, P) has the batch axis, so its slices
-    are not per-sample lists. Every other field is per sample as usual.
+    are not per-sample lists. Every other field is per sample as usual. ``rows`` (folded only,
+    else None) (..., N) int32, viewed as (B * N,): the folded rows that are sites, ascending,
+    then B * N: the centre's pair list (its pairs are (i, i)), so the conv does the centre for
+    the sites only instead of a matmul over every row of the padded batch.
     """
 
     neighbors: jax.Array
@@ -142,6 +147,7 @@ class Rulebook:
     in_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
     out_shape: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
     folded: int = dataclasses.field(default=0, metadata=dict(static=True))
+    rows: jax.Array | None = None
 
     @property
     def out_capacity(self) -> int:
@@ -204,10 +210,6 @@ def window_offsets(window: int) -> np.ndarray:
     """Offsets d in {0..window-1}^3 (window^3, 3) int32, raster order (matches DHW kernels)."""
     r = np.arange(window)
     return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
-
-
-def _inside(coords, shape):
-    return jnp.all((coords >= 0) & (coords < jnp.asarray(shape, jnp.int32)), axis=-1)
 
 
 def _out_size(size: int, window: int, stride: int, pad: int) -> int:
@@ -315,7 +317,7 @@ def _sites(coords, mask, *, in_shape, window, stride, pad, submanifold, out_cap)
         num = coords[None, :, :] - offsets[:, None, :] + pad  # (W, N, 3)
         exact = jnp.all(num % stride == 0, axis=-1)
         cand = num // stride
-        ok = exact & _inside(cand, out_shape) & mask[None, :]
+        ok = exact & in_grid(cand, out_shape) & mask[None, :]
         keys = encode_keys(cand, ok, out_shape).reshape(-1)
         uniq, n_out = unique_sorted_keys(keys, out_cap)
         site_overflow = n_out > out_cap
@@ -399,7 +401,7 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
         never read)."""
         if dense:
             q = flat_coords[:, None] + offsets[jnp.asarray(offs, jnp.int32)] - pad
-            ok = _inside(q, in_shape) & flat_mask[:, None]
+            ok = in_grid(q, in_shape) & flat_mask[:, None]
             cell = sample[:, None] * cells + (q[..., 0] * Y + q[..., 1]) * Z + q[..., 2]
             return grid.at[jnp.where(ok, cell, B * cells)].get(mode="fill", fill_value=N)
         # the searches come in whole (dx, dy) columns: search all, keep these
@@ -434,7 +436,8 @@ def _build_folded(coords, mask, in_shape, window, pad, pcap):
     overflow = jnp.any(counts[..., :c] > pcap, axis=-1)
     return Rulebook(table.reshape(*batch, n_in, W), in_idx, out_idx, counts, coords, mask,
                     overflow, window, 1, pad, True, n_in, in_shape, in_shape,
-                    folded=B if batch else 0)
+                    folded=B if batch else 0,
+                    rows=valid_rows[:N].reshape(*batch, n_in) if batch else None)
 
 
 def _compact(neighbors, *, offsets, n_in, out_cap, pcap):
@@ -471,7 +474,7 @@ def dense_row_lookup(keys, coords, shape, none: int, valid=None):
     cells = X * Y * Z
     grid = jnp.full((cells,), none, jnp.int32)
     grid = grid.at[keys].set(jnp.arange(keys.shape[0], dtype=jnp.int32), mode="drop")
-    ok = _inside(coords, shape) if valid is None else valid & _inside(coords, shape)
+    ok = in_grid(coords, shape) if valid is None else valid & in_grid(coords, shape)
     q = jnp.where(ok, (coords[..., 0] * Y + coords[..., 1]) * Z + coords[..., 2], cells)
     return grid.at[q].get(mode="fill", fill_value=none)
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ssconv_jax.core.checks import as_irreps, check_capacity, concrete_value, raise_if_overflow
+from ssconv_jax.core.keys import in_grid
 
 __all__ = ["SparseTensor"]
 
@@ -143,7 +144,7 @@ class SparseTensor:
         mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
         coords = coords.astype(jnp.int32)
         shape = jnp.asarray(spatial_shape, jnp.int32)
-        inside = jnp.all((coords >= 0) & (coords < shape), axis=-1)
+        inside = in_grid(coords, spatial_shape)
         _check_concrete_coords(coords, mask, inside, spatial_shape)
         mask = mask & inside
         capacity = n if capacity is None else check_capacity(capacity)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, unique_sorted_keys
+from ssconv_jax.core.keys import EMPTY_KEY, decode_keys, encode_keys, in_grid, unique_sorted_keys
 
 
 def test_encode_decode_round_trip_and_order():
@@ -34,3 +34,16 @@ def testunique_sorted_keys_matches_jnp_unique(size):
     assert int(n) == len(want)
     np.testing.assert_array_equal(got[: min(size, len(want))], want[:size])
     assert np.all(np.asarray(got[len(want):]) == EMPTY_KEY)
+
+
+def test_in_grid_per_axis_bounds():
+    """in_grid against a hand-written check: each axis on its own in [0, size), on a grid whose
+    sizes differ per axis (so a swapped axis fails), batched coordinates."""
+    shape = (3, 5, 2)
+    r = np.random.default_rng(0)
+    coords = r.integers(-2, 7, size=(4, 50, 3)).astype(np.int32)
+    want = ((coords[..., 0] >= 0) & (coords[..., 0] < 3) & (coords[..., 1] >= 0)
+            & (coords[..., 1] < 5) & (coords[..., 2] >= 0) & (coords[..., 2] < 2))
+    assert 0 < want.sum() < want.size
+    np.testing.assert_array_equal(in_grid(jnp.asarray(coords), shape), want)
+    assert bool(in_grid(jnp.asarray([2, 4, 1]), shape)) and not bool(in_grid(jnp.asarray([2, 4, 2]), shape))

@@ -139,6 +139,45 @@ def test_out_mask_zeroes_non_sites_forward_and_backward(monkeypatch):
     assert not np.any(np.asarray(got[0])[~mask])  # padding rows get no feature gradient
 
 
+def test_centre_rows_equal_the_masked_centre_forward_and_backward(monkeypatch):
+    """The centre done over a list of the sites (``centre_rows``, a folded rulebook's ``rows``)
+    against the masked matmul over every row: the same outputs and gradients, with garbage in
+    the features' padding rows and the sites out of row order (padding rows among them), in
+    several chunks and a partial last one."""
+    monkeypatch.setattr(pc, "CHUNK_ROWS", 6)
+    st, rb, k = _case("submanifold", seed=8)
+    n = st.capacity
+    perm = np.random.default_rng(3).permutation(n)  # padding rows spread among the sites
+    f = (st.features + jnp.where(st.mask[:, None], 0.0, 3.0))[perm]
+    mask = rb.out_mask[perm]
+    inv = np.argsort(perm)
+    ins = jnp.where(rb.in_idx < n, jnp.asarray(inv)[jnp.minimum(rb.in_idx, n - 1)], n)
+    outs = jnp.where(rb.out_idx < n, jnp.asarray(inv)[jnp.minimum(rb.out_idx, n - 1)], n)
+    sites = np.flatnonzero(np.asarray(mask))
+    assert 6 < len(sites) < n and len(sites) % 6  # several chunks, the last one partial
+    rows = jnp.asarray(np.r_[sites, np.full(n - len(sites), n)], jnp.int32)
+    w = jax.random.normal(jax.random.key(5), (n, 4))
+
+    def conv(ff, kk, listed):
+        extra = dict(centre_rows=rows) if listed else dict(out_mask=mask)
+        return pc.pair_conv(ff, kk, ins, outs, rb.counts, submanifold=True, cap_out=n,
+                            chunk="fixed", **extra)
+
+    y = conv(f, k, True)
+    np.testing.assert_allclose(y, conv(f, k, False), rtol=0, atol=1e-6)
+    assert not np.any(np.asarray(y)[~np.asarray(mask)]) and float(jnp.max(jnp.abs(y))) > 1.0
+
+    def loss(ff, kk, listed):
+        return jnp.sum(jnp.sin(conv(ff, kk, listed)) * w)
+
+    got = jax.grad(loss, argnums=(0, 1))(f, k, True)
+    want = jax.grad(loss, argnums=(0, 1))(f, k, False)
+    for a, b in zip(got, want, strict=True):
+        assert float(jnp.max(jnp.abs(b))) > 0.1
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(got[1][13]))) > 0.1  # the centre's slice gets its gradient
+
+
 def test_chunk_rows_rule():
     # powers of two within [MIN_CHUNK_ROWS, CHUNK_ROWS], never past the list
     for P, c_in, c_out in [(8960, 32, 38), (3840, 64, 76), (512, 128, 304), (20, 4, 4)]:

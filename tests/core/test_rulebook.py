@@ -192,6 +192,10 @@ def test_folded_stacked_rulebook_equals_vmapped_build(shuffle, dense, monkeypatc
     for field in ("neighbors", "counts", "out_coords", "out_mask", "overflow"):
         np.testing.assert_array_equal(getattr(rb, field), getattr(old, field), err_msg=field)
     n, L, P = rb.in_capacity, rb.num_lists, rb.pair_capacity
+    # the centre's list: the folded rows that are sites, ascending, then padding 2 n
+    sites = np.flatnonzero(np.asarray(batch.mask).reshape(-1))
+    assert rb.rows.shape == (2, n) and old.rows is None
+    np.testing.assert_array_equal(rb.rows.reshape(-1), np.r_[sites, np.full(2 * n - len(sites), 2 * n)])
     assert L == old.num_lists == rb.num_offsets // 2
     ins, outs, _ = merge_batch(old.in_idx, old.out_idx, old.counts, n, n)
     np.testing.assert_array_equal(rb.in_idx.reshape(L, 2 * P), ins)

@@ -105,6 +105,20 @@ def test_custom_vjp_matches_autodiff_of_the_reference(mode, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+def _gradients_agree(conv, f, k, w, tol):
+    """Gradients (features, kernel) of sum(sin(conv(f, k, variant)) * w) for variant True
+    against False: equal to ``tol`` and non-trivial. Returns the True variant's."""
+    def loss(ff, kk, variant):
+        return jnp.sum(jnp.sin(conv(ff, kk, variant)) * w)
+
+    got = jax.grad(loss, argnums=(0, 1))(f, k, True)
+    want = jax.grad(loss, argnums=(0, 1))(f, k, False)
+    for a, b in zip(got, want, strict=True):
+        assert float(jnp.max(jnp.abs(b))) > 0.1  # a gradient that can be wrong
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
+    return got
+
+
 def test_out_mask_zeroes_non_sites_forward_and_backward(monkeypatch):
     """The mask applied inside the op (on the centre's matmul) against masking its result: the
     same outputs and gradients, with garbage in the features' padding rows."""
@@ -128,14 +142,7 @@ def test_out_mask_zeroes_non_sites_forward_and_backward(monkeypatch):
                             cap_out=rb.out_capacity)
     assert np.any(np.asarray(unmasked)[~mask])  # without the mask, padding rows hold products
 
-    def loss(ff, kk, inside):
-        return jnp.sum(jnp.sin(conv(ff, kk, inside)) * w)
-
-    got = jax.grad(loss, argnums=(0, 1))(f, k, True)
-    want = jax.grad(loss, argnums=(0, 1))(f, k, False)
-    for a, b in zip(got, want, strict=True):
-        assert float(jnp.max(jnp.abs(b))) > 0.1
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    got = _gradients_agree(conv, f, k, w, tol=1e-6)
     assert not np.any(np.asarray(got[0])[~mask])  # padding rows get no feature gradient
 
 
@@ -167,14 +174,7 @@ def test_centre_rows_equal_the_masked_centre_forward_and_backward(monkeypatch):
     np.testing.assert_allclose(y, conv(f, k, False), rtol=0, atol=1e-6)
     assert not np.any(np.asarray(y)[~np.asarray(mask)]) and float(jnp.max(jnp.abs(y))) > 1.0
 
-    def loss(ff, kk, listed):
-        return jnp.sum(jnp.sin(conv(ff, kk, listed)) * w)
-
-    got = jax.grad(loss, argnums=(0, 1))(f, k, True)
-    want = jax.grad(loss, argnums=(0, 1))(f, k, False)
-    for a, b in zip(got, want, strict=True):
-        assert float(jnp.max(jnp.abs(b))) > 0.1
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    got = _gradients_agree(conv, f, k, w, tol=1e-5)
     assert float(jnp.max(jnp.abs(got[1][13]))) > 0.1  # the centre's slice gets its gradient
 
 

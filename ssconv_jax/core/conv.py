@@ -146,10 +146,9 @@ def _apply_folded(features, rulebook: Rulebook, kernel, dataflow: str, chunk):
     rows = features.reshape(B * n_in, -1)
     ins, outs = rulebook.in_idx.reshape(L, B * P), rulebook.out_idx.reshape(L, B * P)
     counts = jnp.sum(rulebook.counts.reshape(B, -1), axis=0)
-    if dataflow == "gather_scatter":  # masks its output itself
+    if dataflow == "gather_scatter":  # zero off the sites: the centre is done for them only
         out = pair_conv(rows, kernel, ins, outs, counts, submanifold=True, cap_out=B * n_in,
-                        chunk=chunk, out_mask=rulebook.out_mask.reshape(B * n_in),
-                        centre_rows=rulebook.rows.reshape(B * n_in))
+                        chunk=chunk, centre_rows=rulebook.rows.reshape(B * n_in))
         return out.reshape(*batch, n_in, -1)
     if dataflow == "segment_sum":
         out = _segment_sum(rows, rulebook, kernel, B * n_in, (rulebook.num_offsets, B * P))

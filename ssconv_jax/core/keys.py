@@ -25,8 +25,8 @@ def encode_keys(coords, valid, shape):
 
 
 def in_grid(coords, shape):
-    """Whether ``coords`` (..., 3) int lie on the grid ``shape``: (...,) bool, one comparison
-    per axis. XLA:CPU fuses these into the op that reads them (a neighbour lookup's gather),
+    """Whether ``coords`` (..., 3) int (jax or numpy) lie on the grid ``shape``: (...,) bool,
+    one comparison per axis. XLA:CPU fuses these into the op that reads them (a neighbour lookup's gather),
     where ``jnp.all`` over the last axis is a reduction of its own (the folded rulebook's
     lookup took twice as long with it; benchmarks/README.md)."""
     ok = None

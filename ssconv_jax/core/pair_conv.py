@@ -125,6 +125,11 @@ def gather_rows(x, idx):
     return x.at[idx].get(mode="fill", fill_value=0)
 
 
+def _chunk_of(idx, l, j, q):
+    """Chunk j (q entries) of list l of the padded lists ``idx`` (L, P')."""
+    return jax.lax.dynamic_slice(idx, (l, j * q), (1, q))[0]
+
+
 def _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in, cap_out, chunk):
     """What the scan over the offsets reads: the lists padded to whole chunks (L, P'), the
     chunk size, the offsets in scan order (raster order, the centre left out if submanifold),
@@ -140,17 +145,15 @@ def _scan_plan(in_idx, out_idx, counts, kernel, submanifold, n_in, cap_out, chun
     ii, q, n_chunks = _chunks(in_idx, counts[:L], n_in, chunk)
     oi, _, _ = _chunks(out_idx, counts[:L], cap_out, chunk)
 
-    def rows(idx, l, j):
-        return jax.lax.dynamic_slice(idx, (l, j * q), (1, q))[0]
-
     if not submanifold:
-        return q, tuple(range(W)), kernel, n_chunks, lambda t, j: (rows(ii, t, j), rows(oi, t, j))
+        return q, tuple(range(W)), kernel, n_chunks, lambda t, j: (_chunk_of(ii, t, j, q),
+                                                                   _chunk_of(oi, t, j, q))
     offsets = tuple(range(L)) + tuple(range(L + 1, W))
 
     def pick(t, j):
         first = t < L
         l = jnp.where(first, t, 2 * L - 1 - t)
-        a, b = rows(ii, l, j), rows(oi, l, j)
+        a, b = _chunk_of(ii, l, j, q), _chunk_of(oi, l, j, q)
         # the swapped lists' padding (inputs cap_out == n_in, outputs n_in) still clips / drops
         return jnp.where(first, a, b), jnp.where(first, b, a)
 
@@ -175,7 +178,7 @@ def _forward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows, s
         qc, ri, n_c, k_c = _centre_chunks(centre_rows, counts, kernel, chunk, cap_out)
 
         def centre_body(j, acc):
-            r = jax.lax.dynamic_slice(ri, (0, j * qc), (1, qc))[0]
+            r = _chunk_of(ri, 0, j, qc)
             y = features.at[r].get(mode="clip") @ k_c
             return acc.at[r].set(y, mode="drop", indices_are_sorted=True)
 
@@ -220,7 +223,7 @@ def _backward(features, kernel, in_idx, out_idx, counts, out_mask, centre_rows, 
 
         def centre_body(j, carry):
             d_f, d_k = carry
-            r = jax.lax.dynamic_slice(ri, (0, j * qc), (1, qc))[0]
+            r = _chunk_of(ri, 0, j, qc)
             g_ = gather_rows(g, r)
             d_f = d_f.at[r].set(g_ @ k_c.T, mode="drop", indices_are_sorted=True)
             return d_f, d_k + gather_rows(features, r).T @ g_

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ssconv_jax.core.keys import in_grid
 from ssconv_jax.data.batching import choose_indices
 
 __all__ = ["measure_capacities", "round_up"]
@@ -23,7 +24,7 @@ def round_up(x: float, multiple: int = 16) -> int:
 def _occupancy(points, voxel_size, grid, strides):
     c = points.mean(0)
     idx = np.floor((points - c) / voxel_size + grid / 2).astype(np.int64)
-    idx = idx[np.all((idx >= 0) & (idx < grid), axis=1)]
+    idx = idx[in_grid(idx, (grid,) * 3)]
     base = len(np.unique(idx, axis=0))
     levels, dilated = [], []
     for s in strides:
@@ -31,7 +32,7 @@ def _occupancy(points, voxel_size, grid, strides):
         levels.append(len(u))
         d = (u[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)
         g = -(-grid // s)
-        d = d[np.all((d >= 0) & (d < g), axis=1)]
+        d = d[in_grid(d, (g,) * 3)]
         dilated.append(len(np.unique(d, axis=0)))
     return base, levels, dilated
 
